@@ -1,0 +1,692 @@
+"""PPO for continuous (Box) action spaces, in one file: clipped surrogate, GAE, Gaussian policy,
+observation and reward normalization, vectorized Gymnasium 1.x envs.
+
+Usage:
+    python ppo_continuous.py --env Pendulum-v1                     # train; stops at --total-timesteps
+    python ppo_continuous.py --env Pendulum-v1 --target-return -200  # ...or once the last 20 episodes average -200
+    python ppo_continuous.py --env HalfCheetah-v5 --total-timesteps 1000000 --save-model  # needs the mujoco extra
+    python ppo_continuous.py --eval-checkpoint runs/<run>/agent.pt --eval-episodes 10 --capture-video
+    python ppo_continuous.py --help                                 # every flag, with its meaning
+
+Each run writes to `runs/<env>__<exp-name>__<seed>__<time>/`:
+    events.out.tfevents.*  TensorBoard (`tensorboard --logdir runs`): charts/episodic_return, charts/SPS,
+                           losses/policy_loss, losses/value_loss, losses/entropy, losses/approx_kl, ...
+    episodes.csv           one row per finished training episode (raw env return, length, how it ended)
+    agent.pt               with --save-model: weights, normalization statistics, optimizer, args, global
+                           step (torch.load-able with weights_only=True)
+
+References: Schulman et al. 2017 (PPO, arXiv:1707.06347), Schulman et al. 2016 (GAE, arXiv:1506.02438),
+Huang et al. 2022, "The 37 Implementation Details of PPO" (ICLR blog track), Engstrom et al. 2020,
+"Implementation Matters in Deep Policy Gradients" (reward scaling).
+"""
+
+import csv
+import dataclasses
+import difflib
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+
+SCRIPT = "ppo_continuous.py"
+
+
+@dataclass
+class Args:
+    env: str = "Pendulum-v1"
+    """Gymnasium environment id with a Box action space and a flat Box observation space."""
+    seed: int = 1
+    """Seed for the environments, torch, numpy and Python's `random`; same seed, same run (on CPU)."""
+    total_timesteps: int = 100_000
+    """Environment steps to train for, summed over all parallel envs."""
+    num_envs: int = 4
+    """Parallel environments; one rollout collects `num_envs * num_steps` transitions."""
+    num_steps: int = 64
+    """Steps each environment takes per rollout (the horizon T of the paper). Typical: 16 to 2048."""
+    learning_rate: float = 2.5e-3
+    """Adam learning rate (shared by actor and critic). Typical: 1e-4 to 3e-3."""
+    anneal_lr: bool = True
+    """Decay the learning rate linearly to 0 over `total_timesteps`."""
+    gamma: float = 0.99
+    """Discount factor. Typical: 0.9 (short-horizon control) to 0.999."""
+    gae_lambda: float = 0.95
+    """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, high variance)."""
+    num_minibatches: int = 4
+    """Minibatches per epoch; must divide `num_envs * num_steps`."""
+    update_epochs: int = 10
+    """Passes over each rollout (K in the paper). Typical: 3 to 20."""
+    norm_adv: bool = True
+    """Normalize advantages to zero mean, unit std within each minibatch."""
+    clip_coef: float = 0.2
+    """Surrogate clipping epsilon: the probability ratio is kept within [1 - eps, 1 + eps]. Typical: 0.1 to 0.3."""
+    clip_vloss: bool = False
+    """Also clip the value-function update to `clip_coef` around the rollout's value predictions."""
+    ent_coef: float = 0.0
+    """Entropy bonus coefficient (c2 in the paper). Typical: 0 to 0.01."""
+    vf_coef: float = 0.5
+    """Value loss coefficient (c1 in the paper)."""
+    max_grad_norm: float = 0.5
+    """Clip the global gradient norm (actor and critic together) to this value."""
+    target_kl: float | None = None
+    """Stop this rollout's update as soon as a minibatch's approximate KL exceeds this (typical: 0.01 to 0.05);
+    left out, no early stop."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of the actor and of the critic MLP (two separate networks)."""
+    activation: Literal["tanh", "relu"] = "tanh"
+    """Hidden-layer activation of both networks."""
+    device: Literal["auto", "cpu", "cuda", "mps"] = "auto"
+    """Torch device. `auto` picks the CPU: for MLPs this small, a GPU spends more time on transfers than it saves."""
+    threads: int = 1
+    """Torch intra-op threads; 0 keeps torch's default (all cores). 1 is fastest for small MLPs: more threads
+    fight the env loop for the cores."""
+    torch_deterministic: bool = True
+    """Ask torch for deterministic kernels (`torch.use_deterministic_algorithms`); on CPU, runs with the same
+    seed then match exactly."""
+    vectorization: Literal["auto", "native", "sync", "async"] = "auto"
+    """How envs run in parallel: `native` (a batched implementation of the env, e.g. CartPole), `sync` (one
+    process, in turn), `async` (a subprocess per env: pays off only for slow envs). `auto`: native where the
+    env has one, else sync."""
+    exp_name: str = "ppo_continuous"
+    """Experiment name, part of the run directory name."""
+    log_dir: str = "runs"
+    """Parent directory of the run directories."""
+    save_model: bool = False
+    """Save a checkpoint (`agent.pt` in the run directory) at the end of training."""
+    capture_video: bool = False
+    """Record the evaluation episodes to `<run dir>/videos/` (needs the `video` extra)."""
+    target_return: float | None = None
+    """Stop training once the mean return of the last `target_window` training episodes reaches this
+    (CartPole-v1: 500); left out, train for `total_timesteps`."""
+    target_window: int = 20
+    """Episodes averaged for `target_return` and for the progress line (R20 in the report)."""
+    eval_episodes: int = 10
+    """Evaluation episodes played after training (0: none) and by `--eval-checkpoint`, with the deterministic
+    policy (discrete: most likely action; continuous: mean action)."""
+    eval_checkpoint: str | None = None
+    """Skip training: load this checkpoint, play `eval_episodes` episodes, print mean and std of the return."""
+    norm_obs: bool = True
+    """Normalize observations by a running mean and variance (clipped to +-10); the statistics are saved in
+    the checkpoint and frozen during evaluation."""
+    norm_reward: bool = True
+    """Scale rewards by the running std of the discounted return (discount `gamma`), clipped to +-10. Logged
+    episode returns stay the raw env returns."""
+    init_log_std: float = 0.0
+    """Initial log standard deviation of the Gaussian policy, in units of half the action range (0: std 1,
+    i.e. the whole range)."""
+
+
+def fail(message: str) -> None:
+    """Bad input ends the program with one line on stderr and exit code 2, before anything is built."""
+    print(f"{SCRIPT}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args: Args) -> None:
+    positive = ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "target_window")
+    for name in positive:
+        if getattr(args, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    for name in ("learning_rate", "clip_coef", "max_grad_norm"):
+        if not getattr(args, name) > 0:
+            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
+        fail("--gamma must be in (0, 1] and --gae-lambda in [0, 1]")
+    if args.ent_coef < 0 or args.vf_coef < 0:
+        fail("--ent-coef and --vf-coef must be >= 0")
+    if args.target_kl is not None and not args.target_kl > 0:
+        fail(f"--target-kl must be > 0 (or left out), got {args.target_kl}")
+    if args.eval_episodes < 0 or any(h <= 0 for h in args.hidden_sizes):
+        fail("--eval-episodes must be >= 0 and every --hidden-sizes entry > 0")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        fail(
+            f"--num-envs * --num-steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}; "
+            f"pick a divisor of {batch_size}"
+        )
+    if args.norm_adv and batch_size // args.num_minibatches < 2:
+        fail("a minibatch of 1 sample makes advantage normalization divide by zero: lower --num-minibatches")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        fail("--device cuda was asked for but CUDA is not available; use --device cpu")
+    if args.device == "mps" and not torch.backends.mps.is_available():
+        fail("--device mps was asked for but MPS is not available; use --device cpu")
+
+
+def check_env(env_id: str) -> None:
+    """Fail early, with a useful line, on an unknown id or spaces this script cannot handle."""
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.6)
+        hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
+        fail(f"--env {env_id!r} is not a registered Gymnasium environment{hint}")
+    try:
+        env = gym.make(env_id)
+    except gym.error.DependencyNotInstalled as e:
+        fail(f"--env {env_id} needs an optional dependency: {str(e).splitlines()[0]}")
+    except Exception as e:  # a third-party env can fail in any way; the user needs the reason, not a trace
+        fail(f"--env {env_id} could not be created: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+    action_space, observation_space = env.action_space, env.observation_space
+    env.close()
+    if isinstance(action_space, gym.spaces.Discrete):
+        fail(f"--env {env_id} has a discrete action space; use ppo_discrete.py for it")
+    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+        fail(f"--env {env_id} has a {action_space} action space; this script needs a flat Box")
+    if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+        fail(f"--env {env_id} has unbounded actions; this script needs finite bounds to scale its actions to")
+    if not isinstance(observation_space, gym.spaces.Box) or len(observation_space.shape) != 1:
+        fail(
+            f"--env {env_id} observations are {observation_space}; the MLP needs a flat Box "
+            "(wrap images or dicts into a flat vector first)"
+        )
+
+
+def make_envs(args: Args) -> gym.vector.VectorEnv:
+    mode = args.vectorization
+    if mode == "auto":
+        mode = "native" if gym.spec(args.env).vector_entry_point else "sync"
+    if mode == "native":
+        # A batched implementation steps all envs in a few numpy ops: CartPole runs ~10x faster than sync.
+        return gym.make_vec(args.env, args.num_envs, vectorization_mode="vector_entry_point")
+    # Gymnasium 1.x defaults to the NEXT_STEP autoreset mode, which the rollout below is written for.
+    return gym.make_vec(args.env, args.num_envs, vectorization_mode=mode)
+
+
+def layer_init(layer: nn.Linear, gain: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)  # orthogonal init: implementation detail 2 of the 37
+    nn.init.constant_(layer.bias, bias)
+    return layer
+
+
+def mlp(sizes: list[int], activation: type[nn.Module], out_gain: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for n_in, n_out in zip(sizes[:-2], sizes[1:-1], strict=True):
+        layers += [layer_init(nn.Linear(n_in, n_out)), activation()]
+    layers.append(layer_init(nn.Linear(sizes[-2], sizes[-1]), gain=out_gain))
+    return nn.Sequential(*layers)
+
+
+class Agent(nn.Module):
+    """Separate actor and critic MLPs; the policy is a diagonal Gaussian with the actor's output as its mean
+    and a learned, state-independent log-std. It acts in [-1, 1] units: `to_env_action` maps those onto the
+    env's bounds, so one `init_log_std` means the same exploration for every env."""
+
+    def __init__(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box, args: Args):
+        super().__init__()
+        obs_dim, act = observation_space.shape[0], {"tanh": nn.Tanh, "relu": nn.ReLU}[args.activation]
+        self.critic = mlp([obs_dim, *args.hidden_sizes, 1], act, out_gain=1.0)
+        # Gain 0.01 makes the initial mean near 0, the middle of the action range.
+        self.actor = mlp([obs_dim, *args.hidden_sizes, action_space.shape[0]], act, out_gain=0.01)
+        self.actor_logstd = nn.Parameter(torch.full((action_space.shape[0],), args.init_log_std))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def log_prob(self, action: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """Gaussian log-density, summed over the independent action dimensions."""
+        z = (action - mean) / self.actor_logstd.exp()
+        return (-0.5 * z.square() - self.actor_logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample actions; return (action, log-probability, value). A few tensor ops instead of a
+        torch.distributions.Normal object, which costs more than the tiny network itself."""
+        mean = self.actor(obs)  # (n, act_dim)
+        action = mean + self.actor_logstd.exp() * torch.randn_like(mean)
+        return action, self.log_prob(action, mean), self.value(obs)
+
+    def evaluate(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Log-probability of given actions, entropy and value under the current parameters."""
+        mean = self.actor(obs)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.actor_logstd).sum().expand(mean.shape[0])
+        return self.log_prob(action, mean), entropy, self.value(obs)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        """The mean action, for evaluation."""
+        return self.actor(obs)
+
+
+def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
+    """Clip the policy's [-1, 1]-unit action and rescale it to the env's bounds. Only this copy is clipped:
+    the rollout stores and scores the sampled action, so its log-probability stays exact (PITFALLS 6)."""
+    return space.low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (space.high - space.low)
+
+
+class RunningMeanStd:
+    """Mean and variance of everything seen so far, merged batch by batch (Chan et al. 1979), in float64."""
+
+    def __init__(self, shape: tuple[int, ...] = ()):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.mean = self.mean + delta * n / total
+        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
+        self.count = total
+
+    def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+
+    def state_dict(self) -> dict:
+        # Tensors and floats only, so the checkpoint loads with torch.load(weights_only=True) (PITFALLS 10).
+        return {
+            "mean": torch.tensor(self.mean),
+            "var": torch.tensor(self.var),
+            "count": float(self.count),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var, self.count = state["mean"].numpy(), state["var"].numpy(), float(state["count"])
+
+
+def normalized(obs: np.ndarray, obs_rms: RunningMeanStd | None) -> np.ndarray:
+    return obs if obs_rms is None else obs_rms.normalize(obs)
+
+
+class RewardScaler:
+    """Divide rewards by the running std of the discounted return, so value targets have about unit scale
+    whatever the env's reward units. Its discount is the training `gamma` (PITFALLS 8)."""
+
+    def __init__(self, num_envs: int, gamma: float):
+        self.gamma, self.rms, self.returns = gamma, RunningMeanStd(), np.zeros(num_envs)
+
+    def __call__(self, reward: np.ndarray, valid: np.ndarray, done: np.ndarray) -> np.ndarray:
+        self.returns = self.returns * self.gamma + reward
+        if valid.any():  # reset steps carry no reward and no return
+            self.rms.update(self.returns[valid])
+        self.returns[done] = 0.0
+        return np.clip(reward / np.sqrt(self.rms.var + 1e-8), -10.0, 10.0)
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    terminations: torch.Tensor,
+    truncations: torch.Tensor,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalized Advantage Estimation, one backward pass over time. All inputs are (T, num_envs).
+
+    `next_values[t]` is V of the observation that followed step t: for a truncated episode that is the
+    real final observation, so the cut-off tail is bootstrapped; a terminated episode has no future
+    (delta = r - V). Either way the advantage recursion stops at an episode end, so two episodes
+    collected back to back by one env never leak into each other. Returns (advantages, returns).
+    """
+    not_terminated = 1.0 - terminations.float()
+    not_done = 1.0 - torch.maximum(terminations, truncations).float()
+    deltas = rewards + gamma * next_values * not_terminated - values
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        last = deltas[t] + gamma * gae_lambda * not_done[t] * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms, reward_scaler):
+    """Step all envs `num_steps` times with the current policy; `obs_rms` and `reward_scaler` (None: off)
+    are updated along the way, and the rollout holds the normalized observations and scaled rewards.
+
+    Gymnasium 1.x autoreset (NEXT_STEP mode): the step that ends an episode returns the episode's real
+    final observation; the *next* step() call on that env ignores its action and only resets, returning
+    the first observation of a new episode with reward 0. That reset step is not a transition, so its
+    row is marked invalid and kept out of the loss; its value prediction, made on the final
+    observation, is exactly the bootstrap value a truncated episode needs.
+
+    Returns the rollout tensors, each (num_steps, num_envs, ...), and the observation and autoreset
+    flags that the next rollout starts from.
+    """
+    num_envs = envs.num_envs
+    obs_buf = torch.zeros((num_steps, num_envs, *envs.single_observation_space.shape), device=device)
+    actions = torch.zeros((num_steps, num_envs, *envs.single_action_space.shape), device=device)
+    logprobs = torch.zeros((num_steps, num_envs), device=device)
+    values = torch.zeros((num_steps + 1, num_envs), device=device)  # row T: bootstrap of the last step
+    rewards = np.zeros((num_steps, num_envs), dtype=np.float32)
+    raw_rewards = np.zeros((num_steps, num_envs), dtype=np.float32)
+    terminations = np.zeros((num_steps, num_envs), dtype=bool)
+    truncations = np.zeros((num_steps, num_envs), dtype=bool)
+    valid = np.zeros((num_steps, num_envs), dtype=bool)
+    for t in range(num_steps):
+        if obs_rms is not None:
+            obs_rms.update(next_obs)
+        obs_t = torch.as_tensor(normalized(next_obs, obs_rms), dtype=torch.float32, device=device)
+        with torch.no_grad():
+            action, logprob, value = agent.act(obs_t)
+        obs_buf[t], actions[t], logprobs[t], values[t] = obs_t, action, logprob, value
+        valid[t] = ~autoreset
+        next_obs, reward, terminated, truncated, _ = envs.step(
+            to_env_action(action.cpu().numpy(), envs.single_action_space)
+        )
+        raw_rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
+        autoreset = terminated | truncated
+        rewards[t] = reward if reward_scaler is None else reward_scaler(reward, valid[t], autoreset)
+    with torch.no_grad():
+        values[num_steps] = agent.value(
+            torch.as_tensor(normalized(next_obs, obs_rms), dtype=torch.float32, device=device)
+        )
+    rollout = {
+        "obs": obs_buf,
+        "actions": actions,
+        "logprobs": logprobs,
+        "values": values[:-1],
+        "next_values": values[1:],
+        "rewards": torch.as_tensor(rewards, device=device),
+        "raw_rewards": torch.as_tensor(raw_rewards, device=device),
+        "terminations": torch.as_tensor(terminations, device=device),
+        "truncations": torch.as_tensor(truncations, device=device),
+        "valid": torch.as_tensor(valid, device=device),
+    }
+    return rollout, next_obs, autoreset
+
+
+def flatten_valid(rollout: dict, advantages: torch.Tensor, returns: torch.Tensor) -> dict:
+    """Flatten (T, num_envs) to (batch,) and drop the autoreset rows, which hold no transition."""
+    keep = rollout["valid"].reshape(-1)
+    batch = {k: rollout[k].reshape(-1, *rollout[k].shape[2:])[keep] for k in ("obs", "actions", "logprobs", "values")}
+    batch["advantages"] = advantages.reshape(-1)[keep]
+    batch["returns"] = returns.reshape(-1)[keep]
+    return batch
+
+
+def ppo_update(agent, optimizer, batch, args, generator) -> dict:
+    """K epochs of minibatch gradient steps on the clipped surrogate; returns the logged statistics.
+
+    Target-KL rule: before each gradient step the minibatch's approximate KL between the rollout
+    policy and the current one is checked; once it exceeds `target_kl` the whole update stops (both
+    loops), without taking that step. The estimate is never stale: it is computed on the parameters
+    the step would change.
+    """
+    n = batch["obs"].shape[0]
+    params = list(agent.parameters())
+    stats = {"clipfrac": [], "approx_kl": [], "old_approx_kl": []}
+    grad_steps = 0
+    for _ in range(args.update_epochs):
+        # tensor_split: autoreset rows were dropped, so minibatches may differ in size by one.
+        for mb in torch.randperm(n, generator=generator, device=batch["obs"].device).tensor_split(args.num_minibatches):
+            newlogprob, entropy, newvalue = agent.evaluate(batch["obs"][mb], batch["actions"][mb])
+            logratio = newlogprob - batch["logprobs"][mb]
+            ratio = logratio.exp()
+            with torch.no_grad():
+                # Schulman's unbiased, low-variance KL estimator, (r - 1) - log r; old_approx_kl is -log r.
+                approx_kl = ((ratio - 1) - logratio).mean()
+                stats["old_approx_kl"].append((-logratio).mean().item())
+                stats["approx_kl"].append(approx_kl.item())
+                stats["clipfrac"].append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+            mb_adv = batch["advantages"][mb]
+            if args.norm_adv:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            # Clipped surrogate (eq. 7 of the paper), as a loss to minimize.
+            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+            v_err = (newvalue - batch["returns"][mb]) ** 2
+            if args.clip_vloss:
+                v_clipped = batch["values"][mb] + (newvalue - batch["values"][mb]).clamp(
+                    -args.clip_coef, args.clip_coef
+                )
+                v_err = torch.max(v_err, (v_clipped - batch["returns"][mb]) ** 2)
+            v_loss = 0.5 * v_err.mean()
+            entropy_loss = entropy.mean()
+            loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+            optimizer.step()
+            grad_steps += 1
+        else:
+            continue
+        break  # the inner loop stopped on target_kl: leave the epoch loop too (PITFALLS 7)
+    y_pred, y_true = batch["values"], batch["returns"]
+    var_y = y_true.var().item()
+    out = {k: float(np.mean(v)) for k, v in stats.items()}
+    out["explained_variance"] = float("nan") if var_y == 0 else 1 - (y_true - y_pred).var().item() / var_y
+    if grad_steps:
+        out.update(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=entropy_loss.item())
+    out["grad_steps"] = grad_steps
+    return out
+
+
+def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int, obs_rms, reward_scaler) -> None:
+    """Atomic write: a crash mid-save leaves the previous checkpoint, never a truncated file."""
+    state = {
+        "script": SCRIPT,
+        "agent": agent.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "args": dataclasses.asdict(args),
+        "global_step": global_step,
+        "obs_rms": None if obs_rms is None else obs_rms.state_dict(),
+        "reward_rms": None if reward_scaler is None else reward_scaler.rms.state_dict(),
+    }
+    tmp = f"{path}.tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, flag: str) -> dict:
+    if not os.path.isfile(path):
+        fail(f"{flag} {path!r}: no such file")
+    try:
+        # weights_only=True: the file holds only tensors and plain Python values, so it loads safely.
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        fail(f"{flag} {path!r} is not a readable checkpoint ({type(e).__name__}); was it fully written?")
+    if not isinstance(state, dict) or state.get("script") != SCRIPT:
+        other = state.get("script") if isinstance(state, dict) else None
+        fail(f"{flag} {path!r} was written by {other or 'something else'}, not {SCRIPT}; load it with that script")
+    return state
+
+
+def evaluate(agent, env_id: str, episodes: int, seed: int, device, video_dir: str | None, obs_rms) -> np.ndarray:
+    """Play deterministic-policy episodes in a fresh single env and return their raw returns. `obs_rms` is
+    only read, never updated: evaluation must not shift the statistics the policy was trained with."""
+    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+    if video_dir:
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda _: True, disable_logger=True)
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, total = False, 0.0
+        while not done:
+            with torch.no_grad():
+                obs_t = torch.as_tensor(normalized(obs, obs_rms), dtype=torch.float32, device=device)
+                action = agent.deterministic(obs_t.unsqueeze(0))
+            obs, reward, terminated, truncated, _ = env.step(to_env_action(action[0].cpu().numpy(), env.action_space))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return np.array(returns)
+
+
+class Progress:
+    """One live console line, redrawn at most 4 times a second (a plain line every 10 s when not a tty)."""
+
+    def __init__(self, total: int):
+        self.total, self.start, self.last = total, time.time(), 0.0
+        self.tty = sys.stderr.isatty()
+
+    def update(self, step: int, recent: float, sps: float, force: bool = False) -> None:
+        now = time.time()
+        if not force and now - self.last < (0.25 if self.tty else 10.0):
+            return
+        self.last = now
+        eta = (self.total - step) / max(sps, 1e-9)
+        line = f"step {step:>9,}/{self.total:,}  recent return {recent:9.2f}  SPS {sps:7,.0f}  ETA {eta:5.0f}s"
+        print(f"\r{line}" if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+
+
+def train(args: Args) -> dict:
+    device = torch.device("cpu" if args.device == "auto" else args.device)
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+    run_name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.log_dir, run_name)
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as e:
+        fail(f"--log-dir {args.log_dir!r} cannot be written: {e.strerror}")
+
+    from torch.utils.tensorboard import SummaryWriter  # imported here: it costs ~1 s at startup
+
+    writer = SummaryWriter(run_dir)
+    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    csv_file = open(os.path.join(run_dir, "episodes.csv"), "w", newline="")
+    episodes_csv = csv.writer(csv_file)
+    episodes_csv.writerow(["global_step", "env_index", "return", "length", "terminated", "truncated"])
+
+    # Seeding: Python, numpy and torch here; each env is seeded through reset(seed=...) below.
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.use_deterministic_algorithms(args.torch_deterministic)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    generator = torch.Generator(device=device).manual_seed(args.seed)  # minibatch shuffles
+
+    envs = make_envs(args)
+    agent = Agent(envs.single_observation_space, envs.single_action_space, args).to(device)
+    obs_rms = RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None
+    reward_scaler = RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None
+    # eps 1e-5: detail 3 of the 37. The fused kernel takes ~20% off a small-MLP gradient step on CPU.
+    fused = device.type in ("cpu", "cuda")
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=fused)
+
+    next_obs, _ = envs.reset(seed=args.seed)
+    autoreset = np.zeros(args.num_envs, dtype=bool)
+    episode_return = np.zeros(args.num_envs)
+    episode_length = np.zeros(args.num_envs, dtype=np.int64)
+    recent_returns: list[float] = []
+    num_episodes, global_step, solved = 0, 0, False
+    progress = Progress(args.total_timesteps)
+    start_time = time.time()
+    for iteration in range(1, num_iterations + 1):
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+
+        rollout, next_obs, autoreset = collect_rollout(
+            envs, agent, next_obs, autoreset, args.num_steps, device, obs_rms, reward_scaler
+        )
+
+        # Episode statistics from the raw env rewards, computed here once per rollout rather than per step.
+        rewards = rollout["raw_rewards"].cpu().numpy()
+        valid = rollout["valid"].cpu().numpy()
+        ends = (rollout["terminations"] | rollout["truncations"]).cpu().numpy()
+        terms = rollout["terminations"].cpu().numpy()
+        for t in range(args.num_steps):
+            episode_return += rewards[t]
+            episode_length += valid[t]
+            for i in np.flatnonzero(ends[t]):
+                step = global_step + (t + 1) * args.num_envs
+                ret, length = float(episode_return[i]), int(episode_length[i])
+                episodes_csv.writerow([step, i, ret, length, int(terms[t, i]), int(not terms[t, i])])
+                writer.add_scalar("charts/episodic_return", ret, step)
+                writer.add_scalar("charts/episodic_length", length, step)
+                recent_returns.append(ret)
+                num_episodes += 1
+                episode_return[i], episode_length[i] = 0.0, 0
+                if (
+                    args.target_return is not None
+                    and len(recent_returns) >= args.target_window
+                    and np.mean(recent_returns[-args.target_window :]) >= args.target_return
+                    and not solved
+                ):
+                    solved, solved_step = True, step
+        recent_returns = recent_returns[-args.target_window :]
+        global_step += batch_size
+        csv_file.flush()
+
+        advantages, returns = compute_gae(
+            rollout["rewards"],
+            rollout["values"],
+            rollout["next_values"],
+            rollout["terminations"],
+            rollout["truncations"],
+            args.gamma,
+            args.gae_lambda,
+        )
+        batch = flatten_valid(rollout, advantages, returns)
+        stats = ppo_update(agent, optimizer, batch, args, generator)
+
+        sps = global_step / (time.time() - start_time)
+        recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
+        progress.update(global_step, recent, sps)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        for key, value in stats.items():
+            writer.add_scalar(f"losses/{key}", value, global_step)
+        if solved:
+            global_step = solved_step  # the steps after the target was hit in this rollout do not count
+            break
+
+    wall = time.time() - start_time
+    progress.update(global_step, recent, sps, force=True)
+    if progress.tty:
+        print(file=sys.stderr)
+    envs.close()
+    if args.save_model:
+        save_checkpoint(os.path.join(run_dir, "agent.pt"), agent, optimizer, args, global_step, obs_rms, reward_scaler)
+    csv_file.close()
+    r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
+    status = "solved" if solved else ("not solved" if args.target_return is not None else "done")
+    print(
+        f"{num_episodes} episodes, R{args.target_window} {r_window:.2f}, {global_step:,} steps, "
+        f"{wall:.1f} s, {status}; logs in {run_dir}"
+    )
+    result = {"run_dir": run_dir, "global_step": global_step, "solved": solved, "episodes": num_episodes}
+    if args.eval_episodes > 0:
+        video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
+        eval_returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, video_dir, obs_rms)
+        writer.add_scalar("eval/mean_return", eval_returns.mean(), global_step)
+        print(f"eval: {len(eval_returns)} episodes, return {eval_returns.mean():.2f} +- {eval_returns.std():.2f}")
+        result["eval_returns"] = eval_returns
+    writer.close()
+    return result
+
+
+def evaluate_checkpoint(args: Args) -> np.ndarray:
+    """`--eval-checkpoint`: rebuild the agent from the checkpoint's own args, play, report."""
+    state = load_checkpoint(args.eval_checkpoint, "--eval-checkpoint")
+    saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["args"].items()})
+    check_env(saved.env)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    env = gym.make(saved.env)
+    agent = Agent(env.observation_space, env.action_space, saved)
+    env.close()
+    agent.load_state_dict(state["agent"])
+    obs_rms = None
+    if state["obs_rms"] is not None:
+        obs_rms = RunningMeanStd()
+        obs_rms.load_state_dict(state["obs_rms"])
+    video_dir = (
+        os.path.join(os.path.dirname(os.path.abspath(args.eval_checkpoint)), "videos") if args.capture_video else None
+    )
+    returns = evaluate(agent, saved.env, args.eval_episodes, args.seed, torch.device("cpu"), video_dir, obs_rms)
+    print(f"{saved.env}: {len(returns)} deterministic episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
+    return returns
+
+
+def main() -> None:
+    args = tyro.cli(Args, description=__doc__.split("\n\n")[0])
+    check_args(args)
+    if args.eval_checkpoint is not None:
+        if args.eval_episodes == 0:
+            fail("--eval-checkpoint needs --eval-episodes >= 1")
+        evaluate_checkpoint(args)
+    else:
+        check_env(args.env)
+        train(args)
+
+
+if __name__ == "__main__":
+    main()
