@@ -642,7 +642,14 @@ def train(args: Args) -> dict:
         f"{num_episodes} episodes, R{args.target_window} {r_window:.2f}, {global_step:,} steps, "
         f"{wall:.1f} s, {status}; logs in {run_dir}"
     )
-    result = {"run_dir": run_dir, "global_step": global_step, "solved": solved, "episodes": num_episodes}
+    result = {
+        "run_dir": run_dir,
+        "global_step": global_step,
+        "solved": solved,
+        "episodes": num_episodes,
+        "agent": agent,
+    }
+    result.update(obs_rms=obs_rms, reward_scaler=reward_scaler)
     if args.eval_episodes > 0:
         video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
         eval_returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, video_dir, obs_rms)
@@ -672,7 +679,7 @@ def evaluate_checkpoint(args: Args) -> np.ndarray:
         os.path.join(os.path.dirname(os.path.abspath(args.eval_checkpoint)), "videos") if args.capture_video else None
     )
     returns = evaluate(agent, saved.env, args.eval_episodes, args.seed, torch.device("cpu"), video_dir, obs_rms)
-    print(f"{saved.env}: {len(returns)} deterministic episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
+    print(f"{saved.env}: {len(returns)} episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
     return returns
 
 

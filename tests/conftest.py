@@ -1,0 +1,66 @@
+"""Shared helpers: the two scripts as modules, toy environments that expose the pitfalls, a subprocess runner."""
+
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ppo_continuous
+import ppo_discrete
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPTS = {"discrete": ppo_discrete, "continuous": ppo_continuous}
+
+
+class StepIndexEnv(gym.Env):
+    """Observation = index of the step within the episode; the episode terminates after `length` steps.
+
+    Reward 1 every step. With `terminate=False` it never terminates and only a TimeLimit ends it, which is
+    the truncation toy of PITFALLS 1. `continuous` picks a Box action space instead of a Discrete one.
+    """
+
+    def __init__(self, length: int = 5, terminate: bool = True, continuous: bool = False):
+        self.length, self.terminate = length, terminate
+        self.observation_space = gym.spaces.Box(0.0, np.inf, (1,), np.float32)
+        if continuous:
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        else:
+            self.action_space = gym.spaces.Discrete(2)
+        self.t = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([0.0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        terminated = self.terminate and self.t >= self.length
+        return np.array([self.t], np.float32), 1.0, terminated, False, {}
+
+
+gym.register("StepIndex-v0", entry_point=StepIndexEnv, kwargs={"length": 5})
+gym.register("StepIndexCont-v0", entry_point=StepIndexEnv, kwargs={"length": 5, "continuous": True})
+gym.register("ForeverTen-v0", entry_point=StepIndexEnv, kwargs={"terminate": False}, max_episode_steps=10)
+gym.register(
+    "ForeverTenCont-v0", entry_point=StepIndexEnv, kwargs={"terminate": False, "continuous": True}, max_episode_steps=10
+)
+
+
+def run_script(script: str, *flags: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run a script exactly as a user would, from the repo root."""
+    return subprocess.run(
+        [sys.executable, os.path.join(ROOT, script), *flags],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
+
+
+@pytest.fixture(params=["discrete", "continuous"])
+def mod(request):
+    return SCRIPTS[request.param]

@@ -1,0 +1,165 @@
+"""The math: GAE against a slow reference, time-limit bootstrapping, autoreset rows, the first-minibatch ratio."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import SCRIPTS
+
+
+def slow_gae(rewards, values, next_values, terminations, truncations, gamma, lam):
+    """The report's O(T^2) double loop, per env, extended with the two kinds of episode end."""
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    for i in range(N):
+        for t in range(T):
+            discount, total = 1.0, 0.0
+            for k in range(t, T):
+                future = 0.0 if terminations[k, i] else next_values[k, i]
+                total += discount * (rewards[k, i] + gamma * future - values[k, i])
+                if terminations[k, i] or truncations[k, i]:
+                    break
+                discount *= gamma * lam
+            adv[t, i] = total
+    return adv
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gae_matches_slow_reference(mod, seed):
+    rng = np.random.default_rng(seed)
+    T, N = 64, 5
+    rewards, values, next_values = rng.normal(size=(3, T, N))
+    terminations = rng.random((T, N)) < 0.08
+    truncations = (rng.random((T, N)) < 0.08) & ~terminations
+    expected = slow_gae(rewards, values, next_values, terminations, truncations, 0.97, 0.9)
+    f32 = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    adv, ret = mod.compute_gae(
+        f32(rewards), f32(values), f32(next_values), torch.tensor(terminations), torch.tensor(truncations), 0.97, 0.9
+    )
+    np.testing.assert_allclose(adv.numpy(), expected, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(ret.numpy(), expected + values, rtol=1e-4, atol=1e-4)
+
+
+def test_gae_hand_built_episode_ends(mod):
+    # One env, gamma 0.5, lambda 1, zero values except V(next obs) = 4 everywhere.
+    rewards = torch.ones(4, 1)
+    values = torch.zeros(4, 1)
+    next_values = torch.full((4, 1), 4.0)
+    term = torch.tensor([[False], [True], [False], [False]])
+    trunc = torch.tensor([[False], [False], [False], [True]])
+    adv, _ = mod.compute_gae(rewards, values, next_values, term, trunc, 0.5, 1.0)
+    # step 1 terminates: 1 (no bootstrap); step 0: 1 + 0.5 * (4 - 0) ... as a TD sum: delta0 + 0.5 * delta1.
+    # delta0 = 1 + 0.5 * 4 = 3, delta1 = 1 -> 3.5. Step 3 is truncated: bootstrapped, 1 + 0.5 * 4 = 3.
+    # Step 2: delta2 = 3, + 0.5 * 3 = 4.5.
+    assert adv[:, 0].tolist() == [3.5, 1.0, 4.5, 3.0]
+
+
+def make_args(mod, env_id, **kw):
+    return mod.Args(env=env_id, vectorization="sync", **kw)
+
+
+def rollout_for(mod, args, agent, num_steps):
+    envs = mod.make_envs(args)
+    next_obs, _ = envs.reset(seed=args.seed)
+    autoreset = np.zeros(args.num_envs, dtype=bool)
+    extra = (None, None) if mod is SCRIPTS["continuous"] else ()
+    rollout, _, _ = mod.collect_rollout(envs, agent, next_obs, autoreset, num_steps, torch.device("cpu"), *extra)
+    envs.close()
+    return rollout
+
+
+def test_truncated_episode_bootstraps_from_final_observation(mod):
+    """PITFALLS 1: reward 1 forever, time limit 10, gamma 0.9. The true value of every state is 10.
+
+    A critic that already outputs 10 everywhere must get targets of exactly 10 on every row; treating the
+    time limit as a termination would give the last step of each episode a target of 1 instead."""
+    env_id = "ForeverTenCont-v0" if mod is SCRIPTS["continuous"] else "ForeverTen-v0"
+    args = make_args(mod, env_id, num_envs=3, gamma=0.9)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    with torch.no_grad():
+        agent.critic[-1].weight.zero_()
+        agent.critic[-1].bias.fill_(10.0)
+    rollout = rollout_for(mod, args, agent, num_steps=35)
+    assert rollout["truncations"].sum() == 9 and rollout["terminations"].sum() == 0
+    adv, returns = mod.compute_gae(
+        rollout["rewards"],
+        rollout["values"],
+        rollout["next_values"],
+        rollout["terminations"],
+        rollout["truncations"],
+        0.9,
+        0.95,
+    )
+    valid = rollout["valid"]
+    torch.testing.assert_close(returns[valid], torch.full_like(returns[valid], 10.0))
+
+
+def test_autoreset_rows_are_not_training_data(mod):
+    """PITFALLS 2: the observation is the step index (0..4), 5 is an episode's final observation. The row
+    that holds observation 5 is the ignored autoreset step; none may reach the batch."""
+    env_id = "StepIndexCont-v0" if mod is SCRIPTS["continuous"] else "StepIndex-v0"
+    args = make_args(mod, env_id, num_envs=2)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    rollout = rollout_for(mod, args, agent, num_steps=23)
+    ends = (rollout["terminations"] | rollout["truncations"]).numpy()
+    adv, ret = torch.zeros(23, 2), torch.zeros(23, 2)
+    batch = mod.flatten_valid(rollout, adv, ret)
+    assert set(batch["obs"][:, 0].tolist()) == {0.0, 1.0, 2.0, 3.0, 4.0}
+    # every episode end except those on the last step is followed by one masked row inside this rollout
+    assert 2 * 23 - batch["obs"].shape[0] == ends[:-1].sum()
+    assert ends.sum() == 8
+
+
+def test_ratio_is_one_on_first_minibatch(mod):
+    """PITFALLS 6: the update recomputes exactly the log-probability recorded in the rollout, even for
+    continuous actions far outside the bounds (a wide initial std makes many)."""
+    is_cont = mod is SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4)
+    if is_cont:
+        args.init_log_std = 1.0
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    rollout = rollout_for(mod, args, agent, num_steps=64)
+    batch = mod.flatten_valid(rollout, torch.zeros(64, 4), torch.zeros(64, 4))
+    if is_cont:
+        assert (batch["actions"].abs() > 1).float().mean() > 0.3
+    mb = torch.randperm(batch["obs"].shape[0])[:64]
+    newlogprob, _, _ = agent.evaluate(batch["obs"][mb], batch["actions"][mb])
+    ratio = (newlogprob - batch["logprobs"][mb]).exp()
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-6)
+
+
+def test_target_kl_stops_after_one_gradient_step(mod):
+    """PITFALLS 7: with a tiny target_kl the first step moves the policy, the second minibatch sees KL > target
+    and the whole update (all epochs) stops."""
+    is_cont = mod is SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, target_kl=1e-9)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    rollout = rollout_for(mod, args, agent, num_steps=64)
+    advantages = torch.randn(64, 4)
+    batch = mod.flatten_valid(rollout, advantages, advantages)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    stats = mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+    assert stats["grad_steps"] == 1
+    args.target_kl = None
+    stats = mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+    assert stats["grad_steps"] == args.update_epochs * args.num_minibatches
+
+
+def test_rollout_tensors_are_float32(mod):
+    """PITFALLS 11: float64 numpy rewards and observations are cast once, to float32, for every device."""
+    is_cont = mod is SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    rollout = rollout_for(mod, args, agent, num_steps=8)
+    for key in ("obs", "logprobs", "values", "next_values", "rewards"):
+        assert rollout[key].dtype == torch.float32, key

@@ -1,0 +1,202 @@
+"""The scripts as a user runs them: flags, bad input, logs, checkpoints, evaluation, determinism."""
+
+import ast
+import csv
+import dataclasses
+import glob
+import json
+import os
+
+import pytest
+import torch
+
+from conftest import ROOT, SCRIPTS, run_script
+
+FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
+CONTINUOUS_ONLY = {"norm_obs", "norm_reward", "init_log_std"}
+# Defaults that differ on purpose: the env and run name, and hyperparameters tuned per action space.
+DEFAULTS_MAY_DIFFER = {"env", "exp_name", "total_timesteps", "num_envs", "num_steps", "learning_rate", "gamma",
+                       "num_minibatches", "update_epochs", "ent_coef", "gae_lambda", "clip_coef"}  # fmt: skip
+
+
+def args_fields(path: str) -> dict:
+    """(annotation, default, docstring) of each Args field, read from the source as a reader sees it."""
+    tree = ast.parse(open(os.path.join(ROOT, path)).read())
+    body = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args").body
+    fields = {}
+    for node, nxt in zip(body, body[1:] + [None], strict=True):
+        if isinstance(node, ast.AnnAssign):
+            doc = nxt.value.value if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) else None
+            fields[node.target.id] = (ast.unparse(node.annotation), ast.unparse(node.value), doc)
+    return fields
+
+
+def test_shared_flags_are_identical():
+    discrete, continuous = args_fields(FILES["discrete"]), args_fields(FILES["continuous"])
+    assert set(continuous) - set(discrete) == CONTINUOUS_ONLY
+    assert set(discrete) <= set(continuous)
+    for name, (annotation, default, doc) in discrete.items():
+        c_annotation, c_default, c_doc = continuous[name]
+        assert doc and c_doc, f"--{name} has no docstring"
+        assert annotation == c_annotation, name
+        if name not in ("env",):  # the env docstring names the action space it takes
+            assert doc == c_doc, f"--{name}: docstrings differ"
+        if name not in DEFAULTS_MAY_DIFFER:
+            assert default == c_default, f"--{name}: defaults differ ({default} vs {c_default})"
+    for name in CONTINUOUS_ONLY:
+        assert continuous[name][2], f"--{name} has no docstring"
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_help_lists_every_flag(kind):
+    out = run_script(FILES[kind], "--help")
+    assert out.returncode == 0, out.stderr
+    for field in dataclasses.fields(SCRIPTS[kind].Args):
+        assert f"--{field.name.replace('_', '-')}" in out.stdout, field.name
+
+
+BAD_INPUTS = [
+    ("discrete", ["--env", "CartPole-v9"], "CartPole-v1"),
+    ("discrete", ["--env", "NoSuchEnv-v0"], "not a registered"),
+    ("discrete", ["--env", "Pendulum-v1"], "ppo_continuous.py"),
+    ("continuous", ["--env", "CartPole-v1"], "ppo_discrete.py"),
+    ("discrete", ["--num-envs", "3", "--num-steps", "5", "--num-minibatches", "4"], "--num-minibatches"),
+    ("continuous", ["--num-steps", "0"], "--num-steps"),
+    ("discrete", ["--num-envs", "-1"], "--num-envs"),
+    ("continuous", ["--learning-rate", "0"], "--learning-rate"),
+    ("discrete", ["--num-envs", "1", "--num-steps", "4", "--num-minibatches", "4"], "minibatch of 1"),
+    ("discrete", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
+    ("continuous", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
+]
+
+
+@pytest.mark.parametrize("kind,flags,needle", BAD_INPUTS)
+def test_bad_input_is_one_line_exit_2(kind, flags, needle):
+    out = run_script(FILES[kind], *flags)
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert needle in lines[0] and lines[0].startswith(f"{FILES[kind]}: error:")
+
+
+def read_episodes(run_dir: str) -> list[dict]:
+    with open(os.path.join(run_dir, "episodes.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_short_run_writes_tensorboard_and_csv(kind, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = run_script(FILES[kind], "--total-timesteps", "2048", "--log-dir", str(tmp_path), "--eval-episodes", "1")
+    assert out.returncode == 0, out.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "*"))
+    acc = EventAccumulator(run_dir)
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in ["charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
+                "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
+                "losses/old_approx_kl", "losses/clipfrac", "losses/explained_variance"]:  # fmt: skip
+        assert tag in tags, tag
+    assert acc.Tags()["tensors"], "hyperparameter text table missing"
+    rows = read_episodes(run_dir)
+    assert list(rows[0]) == ["global_step", "env_index", "return", "length", "terminated", "truncated"]
+    assert all(int(r["terminated"]) + int(r["truncated"]) == 1 for r in rows)
+    # PITFALLS 9: the CSV and TensorBoard hold the same episodes, with raw returns.
+    logged = [e.value for e in acc.Scalars("charts/episodic_return")]
+    assert [float(r["return"]) for r in rows] == pytest.approx(logged, rel=1e-6)  # TensorBoard keeps float32
+    if kind == "discrete":  # CartPole's raw return is the episode length
+        assert all(float(r["return"]) == int(r["length"]) for r in rows)
+    else:  # Pendulum: 200 steps of reward in [-16.3, 0], so raw returns are far below normalized ones
+        assert all(int(r["length"]) == 200 and int(r["truncated"]) == 1 for r in rows)
+        assert min(float(r["return"]) for r in rows) < -500
+    assert "episodes," in out.stdout and "eval:" in out.stdout
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_same_seed_same_episodes(kind, tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        out = run_script(FILES[kind], "--total-timesteps", "3072", "--seed", "7", "--log-dir", str(tmp_path / name),
+                         "--eval-episodes", "0")  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        (run_dir,) = glob.glob(str(tmp_path / name / "*"))
+        runs.append([(r["global_step"], r["return"]) for r in read_episodes(run_dir)])
+    assert runs[0] == runs[1] and len(runs[0]) > 5
+
+
+PROBE = """
+import json, sys, torch
+sys.path.insert(0, {root!r})
+import {module} as m
+sys.argv = ["x"]
+state = torch.load({path!r}, weights_only=True)
+args = m.Args(**{{k: tuple(v) if isinstance(v, list) else v for k, v in state["args"].items()}})
+import gymnasium as gym
+env = gym.make(args.env)
+agent = m.Agent(env.observation_space, env.action_space, args)
+agent.load_state_dict(state["agent"])
+obs = torch.tensor({obs!r})
+if state.get("obs_rms") is not None:
+    rms = m.RunningMeanStd()
+    rms.load_state_dict(state["obs_rms"])
+    before = (rms.mean.tolist(), rms.var.tolist(), rms.count)
+    m.evaluate(agent, args.env, 2, 0, torch.device("cpu"), None, rms)
+    assert before == (rms.mean.tolist(), rms.var.tolist(), rms.count), "evaluation changed the statistics"
+    obs = torch.tensor(m.normalized(obs.numpy(), rms), dtype=torch.float32)
+    print(json.dumps({{"rms": before}}))
+print(json.dumps({{"actions": agent.deterministic(obs).tolist()}}))
+"""
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_checkpoint_round_trip_in_fresh_process(kind, tmp_path):
+    import subprocess
+    import sys
+
+    mod = SCRIPTS[kind]
+    args = mod.Args(total_timesteps=2048, log_dir=str(tmp_path), save_model=True, eval_episodes=0)
+    result = mod.train(args)
+    path = os.path.join(result["run_dir"], "agent.pt")
+    state = torch.load(path, weights_only=True)  # PITFALLS 10: loads under the safe loader
+    assert state["global_step"] == result["global_step"] and state["args"]["env"] == args.env
+    assert "optimizer" in state and not os.path.exists(path + ".tmp")
+    obs = torch.randn(16, 4 if kind == "discrete" else 3).tolist()
+    code = PROBE.format(root=ROOT, module=FILES[kind][:-3], path=path, obs=obs)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = [json.loads(line) for line in out.stdout.strip().splitlines()]
+    agent = result["agent"]
+    obs_t = torch.tensor(obs)
+    if kind == "continuous":
+        rms = result["obs_rms"]
+        assert lines[0]["rms"] == [rms.mean.tolist(), rms.var.tolist(), rms.count]
+        obs_t = torch.tensor(mod.normalized(obs_t.numpy(), rms), dtype=torch.float32)
+    with torch.no_grad():
+        assert lines[-1]["actions"] == agent.deterministic(obs_t).tolist()
+    # and the documented evaluation command runs on it
+    out = run_script(FILES[kind], "--eval-checkpoint", path, "--eval-episodes", "2")
+    assert out.returncode == 0, out.stderr
+    assert "2 episodes, return" in out.stdout
+
+
+@pytest.mark.parametrize("kind,other", [("discrete", "continuous"), ("continuous", "discrete")])
+def test_checkpoint_from_other_script_is_refused(kind, other, tmp_path):
+    mod = SCRIPTS[other]
+    result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
+    out = run_script(FILES[kind], "--eval-checkpoint", os.path.join(result["run_dir"], "agent.pt"))
+    assert out.returncode == 2 and FILES[other] in out.stderr and "Traceback" not in out.stderr
+
+
+def test_corrupt_checkpoint_is_refused(tmp_path):
+    path = tmp_path / "agent.pt"
+    path.write_bytes(b"not a checkpoint")
+    out = run_script(FILES["discrete"], "--eval-checkpoint", str(path))
+    assert out.returncode == 2 and "not a readable checkpoint" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_reward_scaler_discount_is_gamma(tmp_path):
+    """PITFALLS 8."""
+    mod = SCRIPTS["continuous"]
+    result = mod.train(mod.Args(total_timesteps=512, gamma=0.93, log_dir=str(tmp_path), eval_episodes=0))
+    assert result["reward_scaler"].gamma == 0.93
