@@ -1,0 +1,326 @@
+"""Run a named suite of experiments with the real scripts, then tabulate and plot the results.
+
+Usage:
+    python benchmark/run.py --suite defaults --workers 2     # our defaults: CartPole, Acrobot, Pendulum
+    python benchmark/run.py --suite report --seeds 5         # the report's configurations on our flags
+    python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, 1M steps (long)
+    python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
+
+Each run is `python ppo_*.py ...` in a subprocess, exactly what a user would type. Its per-episode CSV is
+copied to `benchmark/results/<suite>/episodes/<experiment>__<seed>.csv` with a `<...>.json` beside it
+(command, wall time); a restarted suite skips every run that has both. Then `results.md`, `results.json`
+and the plots are written to `benchmark/results/<suite>/`.
+"""
+
+import argparse
+import concurrent.futures
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "benchmark", "results")
+
+
+@dataclass
+class Experiment:
+    name: str
+    script: str
+    env: str
+    flags: list[str]
+    seeds: int
+    target: float | None = None  # R20 that counts as solved (and stops the run when `stop_at_target`)
+    stop_at_target: bool = False
+    report: dict = field(default_factory=dict)  # the report's own row, where it has one
+
+
+# The report's shared CartPole settings: one env, an update every 20 steps (the usual choice in the style
+# it describes), minibatches of 5 (20 / 4), 4 epochs, constant learning rate, ReLU hidden layers.
+REPORT_CARTPOLE = ["--num-envs", "1", "--num-steps", "20", "--num-minibatches", "4", "--update-epochs", "4",
+                   "--no-anneal-lr", "--gamma", "0.99", "--gae-lambda", "0.95", "--activation", "relu",
+                   "--total-timesteps", "1000000"]  # fmt: skip
+# Tables 3 and 4 (Tables 1 and 2 give the configurations): episodes, R20, R_avg, T_avg, terminations, truncations.
+REPORT_CARTPOLE_ROWS = {
+    (0.1, 0.5, 0.001): (564, 500.0, 151.48, 151.48, 535, 29),
+    (0.1, 0.5, 0.01): (524, 500.0, 171.55, 171.55, 469, 55),
+    (0.1, 1.0, 0.001): (2465, 500.0, 172.69, 172.69, 2403, 62),
+    (0.1, 1.0, 0.01): (457, 500.0, 144.03, 144.03, 419, 38),
+    (0.2, 0.5, 0.001): (345, 500.0, 136.00, 136.00, 313, 32),
+    (0.2, 0.5, 0.01): (380, 500.0, 124.48, 124.48, 354, 26),
+    (0.2, 1.0, 0.001): (475, 500.0, 157.61, 157.61, 421, 54),
+    (0.2, 1.0, 0.01): (441, 500.0, 142.35, 142.35, 409, 32),
+}
+ROW_KEYS = ("episodes", "r20", "r_avg", "t_avg", "terminations", "truncations")
+
+
+def report_suite(seeds: int) -> list[Experiment]:
+    exps = []
+    for (clip, c1, c2), row in REPORT_CARTPOLE_ROWS.items():
+        lr = "1e-3" if clip == 0.1 else "1e-4"  # Table 1 (eps 0.1) uses 1e-3, Table 2 (eps 0.2) 1e-4
+        flags = [*REPORT_CARTPOLE, "--learning-rate", lr, "--clip-coef", str(clip), "--vf-coef", str(c1),
+                 "--ent-coef", str(c2), "--target-return", "500"]  # fmt: skip
+        exps.append(Experiment(f"cartpole_eps{clip}_c1{c1}_c2{c2}", "ppo_discrete.py", "CartPole-v1", flags, seeds,
+                               500.0, True, dict(zip(ROW_KEYS, row, strict=True))))  # fmt: skip
+    # Table 5 / Table 6: 16 epochs, minibatch 5, lr 1e-3; ~991 episodes of ~108 steps = about 107k steps.
+    acrobot = ["--num-envs", "1", "--num-steps", "20", "--num-minibatches", "4", "--update-epochs", "16",
+               "--learning-rate", "1e-3", "--no-anneal-lr", "--clip-coef", "0.2", "--vf-coef", "0.5",
+               "--ent-coef", "0.001", "--activation", "relu", "--total-timesteps", "110000"]  # fmt: skip
+    exps.append(Experiment("acrobot_table5", "ppo_discrete.py", "Acrobot-v1", acrobot, seeds, -80.0, False,
+                           dict(zip(ROW_KEYS, (991, -82.05, -106.88, 107.86, 971, 20), strict=True))))  # fmt: skip
+    # Table 7 / Tables 8, 9: minibatch 64, 16 epochs, lr 3e-4, no entropy bonus, 5800 episodes = 1.16M steps.
+    # The report gives no update interval; 2048 steps is the usual one for this setting. Config 1 had no
+    # normalization and no gradient clipping; config 2 added a fixed reward scale of 0.01 and clipping at 50,
+    # mapped here to our adaptive reward scaling and --max-grad-norm 50.
+    pendulum = ["--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32", "--update-epochs", "16",
+                "--learning-rate", "3e-4", "--no-anneal-lr", "--clip-coef", "0.2", "--vf-coef", "0.5",
+                "--ent-coef", "0", "--gamma", "0.99", "--gae-lambda", "0.95", "--activation", "relu",
+                "--no-norm-obs", "--total-timesteps", "1160000"]  # fmt: skip
+    exps.append(Experiment("pendulum_table7", "ppo_continuous.py", "Pendulum-v1",
+                           [*pendulum, "--no-norm-reward", "--max-grad-norm", "1e9"], seeds, -200.0, False,
+                           dict(zip(ROW_KEYS, (5800, -297.1, -1021.26, 200.0, 0, 5795), strict=True))))  # fmt: skip
+    exps.append(Experiment("pendulum_table7_scaled_clip50", "ppo_continuous.py", "Pendulum-v1",
+                           [*pendulum, "--norm-reward", "--max-grad-norm", "50"], seeds, -200.0, False,
+                           dict(zip(ROW_KEYS, (5800, -359.77, -676.36, 200.0, 0, 5722), strict=True))))  # fmt: skip
+    return exps
+
+
+def defaults_suite(seeds: int | None) -> list[Experiment]:
+    return [
+        Experiment("cartpole", "ppo_discrete.py", "CartPole-v1", ["--target-return", "500"], seeds or 10, 500.0, True),
+        Experiment("acrobot", "ppo_discrete.py", "Acrobot-v1", ["--total-timesteps", "500000"], seeds or 5, -80.0),
+        Experiment(
+            "pendulum", "ppo_continuous.py", "Pendulum-v1", ["--target-return", "-200"], seeds or 10, -200.0, True
+        ),  # fmt: skip
+    ]
+
+
+MUJOCO_PRESET = ["--total-timesteps", "1000000"]
+
+
+def mujoco_suite(seeds: int | None) -> list[Experiment]:
+    return [
+        Experiment(env.split("-")[0].lower(), "ppo_continuous.py", env, MUJOCO_PRESET, seeds or 3, target)
+        for env, target in (("HalfCheetah-v5", 5000.0), ("Hopper-v5", 2500.0), ("Walker2d-v5", 3500.0))
+    ]
+
+
+def suite(name: str, seeds: int | None) -> list[Experiment]:
+    if name == "report":
+        return report_suite(seeds or 5)
+    return {"defaults": defaults_suite, "mujoco": mujoco_suite}[name](seeds)
+
+
+def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
+    """One training run in a subprocess; its CSV and a small JSON record land in `out_dir/episodes/`."""
+    stem = os.path.join(out_dir, "episodes", f"{exp.name}__{seed}")
+    log_dir = tempfile.mkdtemp(prefix="ppo_bench_")
+    cmd = [sys.executable, exp.script, "--env", exp.env, "--seed", str(seed), "--exp-name", exp.name,
+           "--log-dir", log_dir, "--eval-episodes", "0", *exp.flags]  # fmt: skip
+    start = time.time()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    wall = time.time() - start
+    if proc.returncode != 0:
+        shutil.rmtree(log_dir, ignore_errors=True)
+        raise RuntimeError(f"{exp.name} seed {seed} failed:\n{proc.stderr[-2000:]}")
+    (run_dir,) = [os.path.join(log_dir, d) for d in os.listdir(log_dir)]
+    os.makedirs(os.path.dirname(stem), exist_ok=True)
+    shutil.copyfile(os.path.join(run_dir, "episodes.csv"), stem + ".csv.tmp")
+    os.replace(stem + ".csv.tmp", stem + ".csv")
+    shutil.rmtree(log_dir, ignore_errors=True)
+    record = {"command": " ".join(["python", *cmd[1:6], *cmd[8:]]), "wall_s": wall, "summary": proc.stdout.strip()}
+    with open(stem + ".json.tmp", "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(stem + ".json.tmp", stem + ".json")  # written last: its presence marks the run as finished
+    return record
+
+
+def load_episodes(path: str) -> dict[str, np.ndarray]:
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    cols = ("global_step", "env_index", "return", "length", "terminated", "truncated")
+    return {c: data[:, i] for i, c in enumerate(cols)}
+
+
+def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last `window` values at each episode (fewer at the start), as the report plots it."""
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def run_metrics(ep: dict, wall_s: float, target: float | None) -> dict:
+    """The report's per-run row, plus steps to the target, the final return, wall time and SPS."""
+    returns, steps = ep["return"], ep["global_step"]
+    r20 = rolling_mean(returns, 20)
+    full = np.arange(len(returns)) >= 19  # R20 needs 20 episodes
+    hit = np.flatnonzero(full & (r20 >= target)) if target is not None else np.array([])
+    total_steps = float(steps[-1]) if len(steps) else 0.0
+    return {
+        "episodes": len(returns),
+        "r20": float(returns[-20:].mean()),
+        "r_avg": float(returns.mean()),
+        "t_avg": float(ep["length"].mean()),
+        "terminations": int(ep["terminated"].sum()),
+        "truncations": int(ep["truncated"].sum()),
+        "steps_to_target": float(steps[hit[0]]) if len(hit) else math.nan,
+        "episodes_to_target": float(hit[0] + 1) if len(hit) else math.nan,
+        "final_return_100": float(returns[-100:].mean()),
+        "wall_s": wall_s,
+        "sps": total_steps / wall_s if wall_s > 0 else math.nan,
+    }
+
+
+def aggregate(exps: list[Experiment], out_dir: str) -> dict:
+    summary = {}
+    for exp in exps:
+        runs = []
+        for seed in range(1, exp.seeds + 1):
+            stem = os.path.join(out_dir, "episodes", f"{exp.name}__{seed}")
+            if os.path.exists(stem + ".json"):
+                with open(stem + ".json") as f:
+                    wall = json.load(f)["wall_s"]
+                runs.append(run_metrics(load_episodes(stem + ".csv"), wall, exp.target))
+        if runs:
+            summary[exp.name] = {"env": exp.env, "target": exp.target, "flags": " ".join(exp.flags),
+                                 "runs": runs, "report": exp.report}  # fmt: skip
+    return summary
+
+
+def mean_std(values: list[float], fmt: str = "{:.1f}") -> str:
+    v = np.array(values, dtype=float)
+    ok = v[~np.isnan(v)]
+    if len(ok) == 0:
+        return "never"
+    text = f"{fmt.format(ok.mean())} ± {fmt.format(ok.std())}"
+    return text if len(ok) == len(v) else f"{text} ({len(ok)}/{len(v)} seeds)"
+
+
+def markdown(summary: dict, suite_name: str, command: str) -> str:
+    lines = [f"# Suite `{suite_name}`", "", f"Made by `{command}` (mean ± std over seeds; the machine is "
+             "shared and its timings are noisy).", ""]  # fmt: skip
+    head = ("| experiment | env | seeds | Episodes | R20 | R_avg | T_avg | Terminations | Truncations | "
+            "steps to target | median steps to target | final return (last 100) | wall s | SPS |")  # fmt: skip
+    lines += [head, "|" + "---|" * 15]
+    for name, s in summary.items():
+        runs = s["runs"]
+        col = lambda k, fmt="{:.1f}", runs=runs: mean_std([r[k] for r in runs], fmt)  # noqa: E731
+        steps = np.array([r["steps_to_target"] for r in runs])
+        solved = steps[~np.isnan(steps)]
+        median = f"{np.median(solved):,.0f} (max {solved.max():,.0f})" if len(solved) == len(steps) else (
+            f"{len(solved)}/{len(steps)} seeds reached it")  # fmt: skip
+        target = "" if s["target"] is None else f" ({s['target']:g})"
+        lines.append(f"| {name} | {s['env']} | {len(runs)} | {col('episodes')} | {col('r20', '{:.2f}')} | "
+                     f"{col('r_avg', '{:.2f}')} | {col('t_avg', '{:.2f}')} | {col('terminations')} | "
+                     f"{col('truncations')} | {col('steps_to_target', '{:,.0f}')}{target} | {median} | "
+                     f"{col('final_return_100', '{:.1f}')} | {col('wall_s')} | {col('sps', '{:,.0f}')} |")  # fmt: skip
+        if s["report"]:
+            r = s["report"]
+            lines.append(f"| ↳ the report | {s['env']} | 1 | {r['episodes']} | {r['r20']:.2f} | {r['r_avg']:.2f} | "
+                         f"{r['t_avg']:.2f} | {r['terminations']} | {r['truncations']} | | | | | |")  # fmt: skip
+    lines += ["", "Flags per experiment (beside `--env`, `--seed`):", ""]
+    lines += [f"- `{name}`: `{s['flags'] or '(defaults)'}`" for name, s in summary.items()]
+    return "\n".join(lines) + "\n"
+
+
+def plot(summary: dict, out_dir: str, out_dir_name: str) -> list[str]:
+    """20-episode mean return against episodes and against env steps: a line per experiment, a band of
+    +- one std over seeds. One figure per env."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for env in sorted({s["env"] for s in summary.values()}):
+        fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+        for name, s in summary.items():
+            if s["env"] != env:
+                continue
+            curves = []
+            for seed in range(1, len(s["runs"]) + 1):
+                ep = load_episodes(os.path.join(out_dir, "episodes", f"{name}__{seed}.csv"))
+                curves.append((ep["global_step"], rolling_mean(ep["return"], 20)))
+            # by episode: runs stop at different counts; average over the runs still going
+            n = max(len(c[1]) for c in curves)
+            grid = np.full((len(curves), n), np.nan)
+            for i, (_, r) in enumerate(curves):
+                grid[i, : len(r)] = r
+            x = np.arange(1, n + 1)
+            m, sd = np.nanmean(grid, 0), np.nanstd(grid, 0)
+            (line,) = axes[0].plot(x, m, label=name, lw=1.2)
+            axes[0].fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.2)
+            # by env steps: each run's curve held at its last value on a common grid up to its end
+            xs = np.linspace(0, max(c[0][-1] for c in curves), 300)
+            vals = np.full((len(curves), len(xs)), np.nan)
+            for i, (st, r) in enumerate(curves):
+                inside = (xs >= st[0]) & (xs <= st[-1])
+                vals[i, inside] = np.interp(xs[inside], st, r)
+            m, sd = np.nanmean(vals, 0), np.nanstd(vals, 0)
+            axes[1].plot(xs, m, color=line.get_color(), lw=1.2)
+            axes[1].fill_between(xs, m - sd, m + sd, color=line.get_color(), alpha=0.2)
+        for ax, xl in zip(axes, ("episode", "env steps"), strict=True):
+            ax.set_xlabel(xl)
+            ax.set_ylabel("mean return, last 20 episodes")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"{env}: {out_dir_name} suite (mean ± std over seeds)")
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"{env.replace('/', '_')}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--suite", choices=["report", "defaults", "mujoco"], required=True)
+    parser.add_argument("--seeds", type=int, default=None, help="seeds per experiment (default: the suite's own)")
+    parser.add_argument("--workers", type=int, default=2, help="runs in parallel (each run uses one torch thread)")
+    parser.add_argument("--only", default=None, help="run only experiments whose name contains this")
+    parser.add_argument("--aggregate-only", action="store_true", help="skip running; rebuild tables and plots")
+    opts = parser.parse_args()
+
+    exps = [e for e in suite(opts.suite, opts.seeds) if opts.only is None or opts.only in e.name]
+    out_dir = os.path.join(RESULTS, opts.suite)
+    os.makedirs(os.path.join(out_dir, "episodes"), exist_ok=True)
+    jobs = [(e, s) for e in exps for s in range(1, e.seeds + 1)]
+    todo = [(e, s) for e, s in jobs if not os.path.exists(os.path.join(out_dir, "episodes", f"{e.name}__{s}.json"))]
+    if not opts.aggregate_only and todo:
+        print(f"{len(jobs)} runs in suite {opts.suite!r}, {len(jobs) - len(todo)} already done, {len(todo)} to run")
+        start, done = time.time(), 0
+        with concurrent.futures.ThreadPoolExecutor(opts.workers) as pool:
+            futures = {pool.submit(run_one, e, s, out_dir): (e, s) for e, s in todo}
+            for fut in concurrent.futures.as_completed(futures):
+                e, s = futures[fut]
+                record = fut.result()
+                done += 1
+                eta = (time.time() - start) / done * (len(todo) - done)
+                print(f"[{done}/{len(todo)}] {e.name} seed {s}: {record['summary'].splitlines()[-1]}  "
+                      f"(ETA {eta / 60:.1f} min)", flush=True)  # fmt: skip
+    summary = aggregate(exps, out_dir)
+    command = "python benchmark/run.py " + " ".join(sys.argv[1:])
+    with open(os.path.join(out_dir, "results.md"), "w") as f:
+        f.write(markdown(summary, opts.suite, command))
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    try:
+        plots = plot(summary, out_dir, opts.suite)
+    except ImportError:
+        plots = []
+        print("matplotlib is missing (pip install -e '.[bench]'): tables written, plots skipped")
+    print(open(os.path.join(out_dir, "results.md")).read())
+    for p in plots:
+        print("plot:", os.path.relpath(p, ROOT))
+
+
+if __name__ == "__main__":
+    main()
