@@ -582,6 +582,7 @@ def train(args: Args) -> dict:
         valid = rollout["valid"].cpu().numpy()
         ends = (rollout["terminations"] | rollout["truncations"]).cpu().numpy()
         terms = rollout["terminations"].cpu().numpy()
+        steps_used = batch_size
         for t in range(args.num_steps):
             episode_return += rewards[t]
             episode_length += valid[t]
@@ -594,16 +595,19 @@ def train(args: Args) -> dict:
                 recent_returns.append(ret)
                 num_episodes += 1
                 episode_return[i], episode_length[i] = 0.0, 0
-                if (
-                    args.target_return is not None
-                    and len(recent_returns) >= args.target_window
-                    and np.mean(recent_returns[-args.target_window :]) >= args.target_return
-                    and not solved
-                ):
-                    solved, solved_step = True, step
+                window = recent_returns[-args.target_window :]
+                if args.target_return is not None and len(window) == args.target_window:
+                    solved = bool(np.mean(window) >= args.target_return)
+                if solved:
+                    break  # episodes after the one that reached the target are not part of this run
+            if solved:
+                steps_used = (t + 1) * args.num_envs  # the steps after the target was reached do not count
+                break
         recent_returns = recent_returns[-args.target_window :]
-        global_step += batch_size
+        global_step += steps_used
         csv_file.flush()
+        if solved:
+            break
 
         advantages, returns = compute_gae(
             rollout["rewards"],
@@ -624,19 +628,16 @@ def train(args: Args) -> dict:
         writer.add_scalar("charts/SPS", sps, global_step)
         for key, value in stats.items():
             writer.add_scalar(f"losses/{key}", value, global_step)
-        if solved:
-            global_step = solved_step  # the steps after the target was hit in this rollout do not count
-            break
 
     wall = time.time() - start_time
-    progress.update(global_step, recent, sps, force=True)
+    r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
+    progress.update(global_step, r_window, global_step / wall, force=True)
     if progress.tty:
         print(file=sys.stderr)
     envs.close()
     if args.save_model:
         save_checkpoint(os.path.join(run_dir, "agent.pt"), agent, optimizer, args, global_step, obs_rms, reward_scaler)
     csv_file.close()
-    r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
     status = "solved" if solved else ("not solved" if args.target_return is not None else "done")
     print(
         f"{num_episodes} episodes, R{args.target_window} {r_window:.2f}, {global_step:,} steps, "
