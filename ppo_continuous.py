@@ -152,6 +152,8 @@ def check_args(args: Args) -> None:
             f"--num-envs * --num-steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}; "
             f"pick a divisor of {batch_size}"
         )
+    if args.total_timesteps < batch_size:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one rollout of {batch_size} steps; raise it")
     if args.norm_adv and batch_size // args.num_minibatches < 2:
         fail("a minibatch of 1 sample makes advantage normalization divide by zero: lower --num-minibatches")
     if args.device == "cuda" and not torch.cuda.is_available():
