@@ -151,8 +151,9 @@ def check_args(args: Args) -> None:
         fail("--device mps was asked for but MPS is not available; use --device cpu")
 
 
-def check_env(env_id: str) -> None:
-    """Fail early, with a useful line, on an unknown id or spaces this script cannot handle."""
+def check_env(env_id: str, capture_video: bool = False) -> None:
+    """Fail early, with a useful line, on an unknown id, spaces this script cannot handle, or a video that
+    could not be recorded (better now than after hours of training)."""
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
@@ -165,6 +166,16 @@ def check_env(env_id: str) -> None:
         fail(f"--env {env_id} could not be created: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
     action_space, observation_space = env.action_space, env.observation_space
     env.close()
+    if capture_video:
+        try:
+            import moviepy  # noqa: F401  (RecordVideo's encoder)
+
+            env = gym.make(env_id, render_mode="rgb_array")
+            env.reset(seed=0)
+            env.render()
+            env.close()
+        except (ImportError, gym.error.DependencyNotInstalled) as e:
+            fail(f"--capture-video needs the video extra (pip install -e '.[video]'): {str(e).splitlines()[0]}")
     if isinstance(action_space, gym.spaces.Box):
         fail(f"--env {env_id} has a continuous (Box) action space; use ppo_continuous.py for it")
     if not isinstance(action_space, gym.spaces.Discrete):
@@ -574,16 +585,16 @@ def evaluate_checkpoint(args: Args) -> np.ndarray:
     """`--eval-checkpoint`: rebuild the agent from the checkpoint's own args, play, report."""
     state = load_checkpoint(args.eval_checkpoint, "--eval-checkpoint")
     saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["args"].items()})
-    check_env(saved.env)
+    check_env(saved.env, args.capture_video)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     env = gym.make(saved.env)
     agent = Agent(env.observation_space, env.action_space, saved)
     env.close()
     agent.load_state_dict(state["agent"])
-    video_dir = (
-        os.path.join(os.path.dirname(os.path.abspath(args.eval_checkpoint)), "videos") if args.capture_video else None
-    )
+    # Next to the checkpoint, one folder per evaluation, so the training run's own videos are never overwritten.
+    run_dir = os.path.dirname(os.path.abspath(args.eval_checkpoint))
+    video_dir = os.path.join(run_dir, "videos", f"eval_{int(time.time())}") if args.capture_video else None
     returns = evaluate(agent, saved.env, args.eval_episodes, args.seed, torch.device("cpu"), video_dir)
     print(f"{saved.env}: {len(returns)} episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
     return returns
@@ -597,7 +608,7 @@ def main() -> None:
             fail("--eval-checkpoint needs --eval-episodes >= 1")
         evaluate_checkpoint(args)
     else:
-        check_env(args.env)
+        check_env(args.env, args.capture_video)
         train(args)
 
 
