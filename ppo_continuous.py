@@ -662,8 +662,9 @@ def train(args: Args) -> dict:
         "solved": solved,
         "episodes": num_episodes,
         "agent": agent,
+        "obs_rms": obs_rms,
+        "reward_scaler": reward_scaler,
     }
-    result.update(obs_rms=obs_rms, reward_scaler=reward_scaler)
     if args.eval_episodes > 0:
         video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
         eval_returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, video_dir, obs_rms)

@@ -46,9 +46,9 @@ class Args:
     """Seed for the environments, torch, numpy and Python's `random`; same seed, same run (on CPU)."""
     total_timesteps: int = 100_000
     """Environment steps to train for, summed over all parallel envs."""
-    num_envs: int = 4
+    num_envs: int = 8
     """Parallel environments; one rollout collects `num_envs * num_steps` transitions."""
-    num_steps: int = 128
+    num_steps: int = 64
     """Steps each environment takes per rollout (the horizon T of the paper). Typical: 16 to 2048."""
     learning_rate: float = 2.5e-3
     """Adam learning rate (shared by actor and critic). Typical: 1e-4 to 3e-3."""
@@ -111,6 +111,9 @@ class Args:
     policy (discrete: most likely action; continuous: mean action)."""
     eval_checkpoint: str | None = None
     """Skip training: load this checkpoint, play `eval_episodes` episodes, print mean and std of the return."""
+    norm_obs: bool = False
+    """Normalize observations by a running mean and variance (clipped to +-10); the statistics are saved in
+    the checkpoint and frozen during evaluation."""
 
 
 def fail(message: str) -> None:
@@ -244,6 +247,39 @@ class Agent(nn.Module):
         return self.actor(obs).argmax(-1)
 
 
+class RunningMeanStd:
+    """Mean and variance of everything seen so far, merged batch by batch (Chan et al. 1979), in float64."""
+
+    def __init__(self, shape: tuple[int, ...] = ()):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.mean = self.mean + delta * n / total
+        self.var = (self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total
+        self.count = total
+
+    def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
+        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+
+    def state_dict(self) -> dict:
+        # Tensors and floats only, so the checkpoint loads with torch.load(weights_only=True) (PITFALLS 10).
+        return {
+            "mean": torch.tensor(self.mean),
+            "var": torch.tensor(self.var),
+            "count": float(self.count),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var, self.count = state["mean"].numpy(), state["var"].numpy(), float(state["count"])
+
+
+def normalized(obs: np.ndarray, obs_rms: RunningMeanStd | None) -> np.ndarray:
+    return obs if obs_rms is None else obs_rms.normalize(obs)
+
+
 def compute_gae(
     rewards: torch.Tensor,
     values: torch.Tensor,
@@ -271,8 +307,9 @@ def compute_gae(
     return advantages, advantages + values
 
 
-def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device):
-    """Step all envs `num_steps` times with the current policy.
+def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms):
+    """Step all envs `num_steps` times with the current policy; `obs_rms` (None: off) is updated along the
+    way, and the rollout holds the normalized observations.
 
     Gymnasium 1.x autoreset (NEXT_STEP mode): the step that ends an episode returns the episode's real
     final observation; the *next* step() call on that env ignores its action and only resets, returning
@@ -293,7 +330,9 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device):
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
     for t in range(num_steps):
-        obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+        if obs_rms is not None:
+            obs_rms.update(next_obs)
+        obs_t = torch.as_tensor(normalized(next_obs, obs_rms), dtype=torch.float32, device=device)
         with torch.no_grad():
             action, logprob, value = agent.act(obs_t)
         obs_buf[t], actions[t], logprobs[t], values[t] = obs_t, action, logprob, value
@@ -302,7 +341,9 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device):
         rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
         autoreset = terminated | truncated
     with torch.no_grad():
-        values[num_steps] = agent.value(torch.as_tensor(next_obs, dtype=torch.float32, device=device))
+        values[num_steps] = agent.value(
+            torch.as_tensor(normalized(next_obs, obs_rms), dtype=torch.float32, device=device)
+        )
     rollout = {
         "obs": obs_buf,
         "actions": actions,
@@ -384,7 +425,7 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     return out
 
 
-def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int) -> None:
+def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int, obs_rms) -> None:
     """Atomic write: a crash mid-save leaves the previous checkpoint, never a truncated file."""
     state = {
         "script": SCRIPT,
@@ -392,6 +433,7 @@ def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int) -
         "optimizer": optimizer.state_dict(),
         "args": dataclasses.asdict(args),
         "global_step": global_step,
+        "obs_rms": None if obs_rms is None else obs_rms.state_dict(),
     }
     tmp = f"{path}.tmp"
     torch.save(state, tmp)
@@ -412,8 +454,9 @@ def load_checkpoint(path: str, flag: str) -> dict:
     return state
 
 
-def evaluate(agent, env_id: str, episodes: int, seed: int, device, video_dir: str | None = None) -> np.ndarray:
-    """Play deterministic-policy episodes in a fresh single env and return their raw returns."""
+def evaluate(agent, env_id: str, episodes: int, seed: int, device, video_dir: str | None, obs_rms) -> np.ndarray:
+    """Play deterministic-policy episodes in a fresh single env and return their raw returns. `obs_rms` is
+    only read, never updated: evaluation must not shift the statistics the policy was trained with."""
     env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
     if video_dir:
         env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda _: True, disable_logger=True)
@@ -423,7 +466,8 @@ def evaluate(agent, env_id: str, episodes: int, seed: int, device, video_dir: st
         done, total = False, 0.0
         while not done:
             with torch.no_grad():
-                action = agent.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+                obs_t = torch.as_tensor(normalized(obs, obs_rms), dtype=torch.float32, device=device)
+                action = agent.deterministic(obs_t.unsqueeze(0))
             obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
             total += float(reward)
             done = terminated or truncated
@@ -480,6 +524,7 @@ def train(args: Args) -> dict:
 
     envs = make_envs(args)
     agent = Agent(envs.single_observation_space, envs.single_action_space, args).to(device)
+    obs_rms = RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None
     # eps 1e-5: detail 3 of the 37. The fused kernel takes ~20% off a small-MLP gradient step on CPU.
     fused = device.type in ("cpu", "cuda")
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=fused)
@@ -496,7 +541,9 @@ def train(args: Args) -> dict:
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
 
-        rollout, next_obs, autoreset = collect_rollout(envs, agent, next_obs, autoreset, args.num_steps, device)
+        rollout, next_obs, autoreset = collect_rollout(
+            envs, agent, next_obs, autoreset, args.num_steps, device, obs_rms
+        )
 
         # Episode statistics from the raw env rewards, computed here once per rollout rather than per step.
         rewards = rollout["rewards"].cpu().numpy()
@@ -557,7 +604,7 @@ def train(args: Args) -> dict:
         print(file=sys.stderr)
     envs.close()
     if args.save_model:
-        save_checkpoint(os.path.join(run_dir, "agent.pt"), agent, optimizer, args, global_step)
+        save_checkpoint(os.path.join(run_dir, "agent.pt"), agent, optimizer, args, global_step, obs_rms)
     csv_file.close()
     status = "solved" if solved else ("not solved" if args.target_return is not None else "done")
     print(
@@ -570,10 +617,11 @@ def train(args: Args) -> dict:
         "solved": solved,
         "episodes": num_episodes,
         "agent": agent,
+        "obs_rms": obs_rms,
     }
     if args.eval_episodes > 0:
         video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
-        eval_returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, video_dir)
+        eval_returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, video_dir, obs_rms)
         writer.add_scalar("eval/mean_return", eval_returns.mean(), global_step)
         print(f"eval: {len(eval_returns)} episodes, return {eval_returns.mean():.2f} +- {eval_returns.std():.2f}")
         result["eval_returns"] = eval_returns
@@ -592,10 +640,15 @@ def evaluate_checkpoint(args: Args) -> np.ndarray:
     agent = Agent(env.observation_space, env.action_space, saved)
     env.close()
     agent.load_state_dict(state["agent"])
+    obs_rms = None
+    if state["obs_rms"] is not None:
+        obs_rms = RunningMeanStd()
+        obs_rms.load_state_dict(state["obs_rms"])
+    # Next to the checkpoint, one folder per evaluation, so the training run's own videos are never overwritten.
     # Next to the checkpoint, one folder per evaluation, so the training run's own videos are never overwritten.
     run_dir = os.path.dirname(os.path.abspath(args.eval_checkpoint))
     video_dir = os.path.join(run_dir, "videos", f"eval_{int(time.time())}") if args.capture_video else None
-    returns = evaluate(agent, saved.env, args.eval_episodes, args.seed, torch.device("cpu"), video_dir)
+    returns = evaluate(agent, saved.env, args.eval_episodes, args.seed, torch.device("cpu"), video_dir, obs_rms)
     print(f"{saved.env}: {len(returns)} episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
     return returns
 

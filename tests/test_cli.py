@@ -13,10 +13,11 @@ import torch
 from conftest import ROOT, SCRIPTS, run_script
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
-CONTINUOUS_ONLY = {"norm_obs", "norm_reward", "init_log_std"}
+CONTINUOUS_ONLY = {"norm_reward", "init_log_std"}
 # Defaults that differ on purpose: the env and run name, and hyperparameters tuned per action space.
-DEFAULTS_MAY_DIFFER = {"env", "exp_name", "total_timesteps", "num_envs", "num_steps", "learning_rate", "gamma",
-                       "num_minibatches", "update_epochs", "ent_coef", "gae_lambda", "clip_coef"}  # fmt: skip
+# Observation normalization helps Pendulum and costs Acrobot a few points of final return (measured), so it is
+# on for continuous control only.
+DEFAULTS_MAY_DIFFER = {"env", "exp_name", "num_steps", "num_minibatches", "learning_rate", "gamma", "norm_obs"}
 
 
 def args_fields(path: str) -> dict:
