@@ -541,6 +541,7 @@ def train(args: Args) -> dict:
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
 
+        rollout_start = time.perf_counter()
         rollout, next_obs, autoreset = collect_rollout(
             envs, agent, next_obs, autoreset, args.num_steps, device, obs_rms
         )
@@ -587,13 +588,17 @@ def train(args: Args) -> dict:
             args.gae_lambda,
         )
         batch = flatten_valid(rollout, advantages, returns)
+        update_start = time.perf_counter()
         stats = ppo_update(agent, optimizer, batch, args, generator)
+        update_end = time.perf_counter()
 
         sps = global_step / (time.time() - start_time)
         recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
         progress.update(global_step, recent, sps)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
+        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)  # env steps, acting, GAE
+        writer.add_scalar("perf/update_seconds", update_end - update_start, global_step)
         for key, value in stats.items():
             writer.add_scalar(f"losses/{key}", value, global_step)
 

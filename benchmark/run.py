@@ -304,7 +304,7 @@ def main() -> None:
                 record = fut.result()
                 done += 1
                 eta = (time.time() - start) / done * (len(todo) - done)
-                print(f"[{done}/{len(todo)}] {e.name} seed {s}: {record['summary'].splitlines()[-1]}  "
+                print(f"[{done}/{len(todo)}] {e.name} seed {s}: {record['summary'].splitlines()[-1].split(';')[0]}  "
                       f"(ETA {eta / 60:.1f} min)", flush=True)  # fmt: skip
     summary = aggregate(exps, out_dir)
     command = "python benchmark/run.py " + " ".join(sys.argv[1:])
