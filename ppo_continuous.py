@@ -561,6 +561,8 @@ def train(args: Args) -> dict:
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
+    if args.torch_deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS needs it (torch docs)
     torch.use_deterministic_algorithms(args.torch_deterministic)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
