@@ -208,7 +208,7 @@ def markdown(summary: dict, suite_name: str, command: str) -> str:
              "shared and its timings are noisy).", ""]  # fmt: skip
     head = ("| experiment | env | seeds | Episodes | R20 | R_avg | T_avg | Terminations | Truncations | "
             "steps to target | median steps to target | final return (last 100) | wall s | SPS |")  # fmt: skip
-    lines += [head, "|" + "---|" * 15]
+    lines += [head, "|" + "---|" * head.count(" | ") + "---|"]
     for name, s in summary.items():
         runs = s["runs"]
         col = lambda k, fmt="{:.1f}", runs=runs: mean_std([r[k] for r in runs], fmt)  # noqa: E731
