@@ -24,6 +24,7 @@ import difflib
 import math
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -98,7 +99,10 @@ class Args:
     log_dir: str = "runs"
     """Parent directory of the run directories."""
     save_model: bool = False
-    """Save a checkpoint (`agent.pt` in the run directory) at the end of training."""
+    """Save a checkpoint (`agent.pt` in the run directory) at the end of training. A run stopped by Ctrl-C or
+    SIGTERM always saves one."""
+    save_every: int = 0
+    """Also write the checkpoint every this many iterations, so a crash loses at most that much (0: never)."""
     capture_video: bool = False
     """Record the evaluation episodes to `<run dir>/videos/` (needs the `video` extra)."""
     target_return: float | None = None
@@ -136,6 +140,8 @@ def check_args(args: Args) -> None:
         fail("--ent-coef and --vf-coef must be >= 0")
     if args.target_kl is not None and not args.target_kl > 0:
         fail(f"--target-kl must be > 0 (or left out), got {args.target_kl}")
+    if args.save_every < 0:
+        fail(f"--save-every must be >= 0 (0: only at the end), got {args.save_every}")
     if args.eval_episodes < 0 or any(h <= 0 for h in args.hidden_sizes):
         fail("--eval-episodes must be >= 0 and every --hidden-sizes entry > 0")
     batch_size = args.num_envs * args.num_steps
@@ -407,9 +413,14 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
             v_loss = 0.5 * v_err.mean()
             entropy_loss = entropy.mean()
             loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+            for name, term in (("policy_loss", pg_loss), ("value_loss", v_loss), ("entropy", entropy_loss)):
+                if not torch.isfinite(term):
+                    raise FloatingPointError(f"non-finite {name}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+            if not torch.isfinite(grad_norm):  # checked before the step, so the parameters stay finite
+                raise FloatingPointError("non-finite gradient")
             optimizer.step()
             grad_steps += 1
         else:
@@ -537,6 +548,16 @@ def train(args: Args) -> dict:
     episode_length = np.zeros(args.num_envs, dtype=np.int64)
     recent_returns: list[float] = []
     num_episodes, global_step, solved = 0, 0, False
+    checkpoint_path = os.path.join(run_dir, "agent.pt")
+    # Ctrl-C or SIGTERM ends the run after the current iteration, with a checkpoint; a second one aborts.
+    interrupted: list[str] = []
+
+    def on_signal(signum, frame):
+        if interrupted:
+            raise KeyboardInterrupt
+        interrupted.append(signal.Signals(signum).name)
+
+    previous_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     progress = Progress(args.total_timesteps)
     start_time = time.time()
     for iteration in range(1, num_iterations + 1):
@@ -591,7 +612,13 @@ def train(args: Args) -> dict:
         )
         batch = flatten_valid(rollout, advantages, returns)
         update_start = time.perf_counter()
-        stats = ppo_update(agent, optimizer, batch, args, generator)
+        try:
+            stats = ppo_update(agent, optimizer, batch, args, generator)
+        except FloatingPointError as e:
+            saved = f"the last checkpoint, {checkpoint_path}, is untouched" if os.path.exists(checkpoint_path) else (
+                "no checkpoint was written")  # fmt: skip
+            print(f"{SCRIPT}: error: {e} in iteration {iteration} (step {global_step:,}); {saved}", file=sys.stderr)
+            sys.exit(1)
         update_end = time.perf_counter()
 
         sps = global_step / (time.time() - start_time)
@@ -603,6 +630,10 @@ def train(args: Args) -> dict:
         writer.add_scalar("perf/update_seconds", update_end - update_start, global_step)
         for key, value in stats.items():
             writer.add_scalar(f"losses/{key}", value, global_step)
+        if args.save_every and iteration % args.save_every == 0:
+            save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms)
+        if interrupted:
+            break
 
     wall = time.time() - start_time
     r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
@@ -610,10 +641,15 @@ def train(args: Args) -> dict:
     if progress.tty:
         print(file=sys.stderr)
     envs.close()
-    if args.save_model:
-        save_checkpoint(os.path.join(run_dir, "agent.pt"), agent, optimizer, args, global_step, obs_rms)
+    for sig, handler in previous_handlers.items():
+        signal.signal(sig, handler)
+    if args.save_model or args.save_every or interrupted:
+        save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms)
+    if interrupted:
+        print(f"{interrupted[0]} received: stopped after {global_step:,} steps, checkpoint in {checkpoint_path}")
     csv_file.close()
     status = "solved" if solved else ("not solved" if args.target_return is not None else "done")
+    status = "interrupted" if interrupted else status
     print(
         f"{num_episodes} episodes, R{args.target_window} {r_window:.2f}, {global_step:,} steps, "
         f"{wall:.1f} s, {status}; logs in {run_dir}"
@@ -626,7 +662,7 @@ def train(args: Args) -> dict:
         "agent": agent,
         "obs_rms": obs_rms,
     }
-    if args.eval_episodes > 0:
+    if args.eval_episodes > 0 and not interrupted:
         video_dir = os.path.join(run_dir, "videos") if args.capture_video else None
         eval_returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, video_dir, obs_rms)
         writer.add_scalar("eval/mean_return", eval_returns.mean(), global_step)

@@ -64,3 +64,18 @@ def run_script(script: str, *flags: str, timeout: float = 300) -> subprocess.Com
 @pytest.fixture(params=["discrete", "continuous"])
 def mod(request):
     return SCRIPTS[request.param]
+
+
+class NaNRewardEnv(StepIndexEnv):
+    """StepIndexEnv whose reward turns NaN from the 300th step on: a broken env that must stop the run cleanly."""
+
+    steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        NaNRewardEnv.steps += 1
+        return obs, (float("nan") if NaNRewardEnv.steps > 300 else reward), terminated, truncated, info
+
+
+gym.register("NaNReward-v0", entry_point=NaNRewardEnv, kwargs={"length": 50})
+gym.register("NaNRewardCont-v0", entry_point=NaNRewardEnv, kwargs={"length": 50, "continuous": True})

@@ -66,6 +66,8 @@ BAD_INPUTS = [
     ("discrete", ["--num-envs", "-1"], "--num-envs"),
     ("continuous", ["--learning-rate", "0"], "--learning-rate"),
     ("discrete", ["--num-envs", "1", "--num-steps", "4", "--num-minibatches", "4"], "minibatch of 1"),
+    ("continuous", ["--save-every", "-1"], "--save-every"),
+    ("discrete", ["--total-timesteps", "100"], "--total-timesteps"),
     ("discrete", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
     ("continuous", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
 ]
