@@ -82,12 +82,12 @@ def report_suite(seeds: int) -> list[Experiment]:
     pendulum = ["--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32", "--update-epochs", "16",
                 "--learning-rate", "3e-4", "--no-anneal-lr", "--clip-coef", "0.2", "--vf-coef", "0.5",
                 "--ent-coef", "0", "--gamma", "0.99", "--gae-lambda", "0.95", "--activation", "relu",
-                "--no-norm-obs", "--total-timesteps", "1160000"]  # fmt: skip
+                "--no-norm-obs", "--total-timesteps", "1160000", "--target-return", "-200"]  # fmt: skip
     exps.append(Experiment("pendulum_table7", "ppo_continuous.py", "Pendulum-v1",
-                           [*pendulum, "--no-norm-reward", "--max-grad-norm", "1e9"], seeds, -200.0, False,
+                           [*pendulum, "--no-norm-reward", "--max-grad-norm", "1e9"], seeds, -200.0, True,
                            dict(zip(ROW_KEYS, (5800, -297.1, -1021.26, 200.0, 0, 5795), strict=True))))  # fmt: skip
     exps.append(Experiment("pendulum_table7_scaled_clip50", "ppo_continuous.py", "Pendulum-v1",
-                           [*pendulum, "--norm-reward", "--max-grad-norm", "50"], seeds, -200.0, False,
+                           [*pendulum, "--norm-reward", "--max-grad-norm", "50"], seeds, -200.0, True,
                            dict(zip(ROW_KEYS, (5800, -359.77, -676.36, 200.0, 0, 5722), strict=True))))  # fmt: skip
     return exps
 
