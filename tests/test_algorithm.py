@@ -62,7 +62,9 @@ def rollout_for(mod, args, agent, num_steps):
     envs = mod.make_envs(args)
     next_obs, _ = envs.reset(seed=args.seed)
     autoreset = np.zeros(args.num_envs, dtype=bool)
-    extra = (None, None) if mod is SCRIPTS["continuous"] else ()
+    extra = [mod.RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None]
+    if mod is SCRIPTS["continuous"]:
+        extra.append(mod.RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None)
     rollout, _, _ = mod.collect_rollout(envs, agent, next_obs, autoreset, num_steps, torch.device("cpu"), *extra)
     envs.close()
     return rollout
@@ -75,6 +77,9 @@ def test_truncated_episode_bootstraps_from_final_observation(mod):
     time limit as a termination would give the last step of each episode a target of 1 instead."""
     env_id = "ForeverTenCont-v0" if mod is SCRIPTS["continuous"] else "ForeverTen-v0"
     args = make_args(mod, env_id, num_envs=3, gamma=0.9)
+    args.norm_obs = True  # normalized inputs change nothing for a constant critic...
+    if hasattr(args, "norm_reward"):
+        args.norm_reward = False  # ...but scaled rewards would change the targets
     envs = mod.make_envs(args)
     agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
     envs.close()
@@ -100,7 +105,7 @@ def test_autoreset_rows_are_not_training_data(mod):
     """PITFALLS 2: the observation is the step index (0..4), 5 is an episode's final observation. The row
     that holds observation 5 is the ignored autoreset step; none may reach the batch."""
     env_id = "StepIndexCont-v0" if mod is SCRIPTS["continuous"] else "StepIndex-v0"
-    args = make_args(mod, env_id, num_envs=2)
+    args = make_args(mod, env_id, num_envs=2, norm_obs=False)  # the batch must show the raw step index
     envs = mod.make_envs(args)
     agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
     envs.close()
