@@ -535,7 +535,7 @@ class Progress:
     """One live console line, redrawn at most 4 times a second (a plain line every 10 s when not a tty)."""
 
     def __init__(self, total: int):
-        self.total, self.start, self.last = total, time.time(), 0.0
+        self.total, self.last = total, 0.0
         self.tty = sys.stderr.isatty()
 
     def update(self, step: int, recent: float, sps: float, force: bool = False) -> None:

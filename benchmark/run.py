@@ -102,7 +102,11 @@ def defaults_suite(seeds: int | None) -> list[Experiment]:
     ]
 
 
-MUJOCO_PRESET = ["--total-timesteps", "1000000"]
+# A starting point, not yet measured here: one env, long rollouts, wider ReLU networks, a narrower initial
+# exploration (std e^-1 of the half range) and the usual discount for locomotion.
+MUJOCO_PRESET = ["--total-timesteps", "1000000", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
+                 "--update-epochs", "10", "--learning-rate", "3e-4", "--gamma", "0.99", "--hidden-sizes", "256",
+                 "256", "--activation", "relu", "--init-log-std", "-1"]  # fmt: skip
 
 
 def mujoco_suite(seeds: int | None) -> list[Experiment]:
