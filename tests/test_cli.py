@@ -68,6 +68,9 @@ BAD_INPUTS = [
     ("discrete", ["--num-envs", "1", "--num-steps", "4", "--num-minibatches", "4"], "minibatch of 1"),
     ("continuous", ["--save-every", "-1"], "--save-every"),
     ("discrete", ["--total-timesteps", "100"], "--total-timesteps"),
+    ("discrete", ["--env", "Blackjack-v1"], "flat Box"),  # a Tuple observation space
+    ("continuous", ["--env", "FrozenLake-v1"], "ppo_discrete.py"),
+    *([("discrete", ["--device", "cuda"], "CUDA is not available")] if not torch.cuda.is_available() else []),
     ("discrete", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
     ("continuous", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
 ]
