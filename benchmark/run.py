@@ -63,12 +63,16 @@ ROW_KEYS = ("episodes", "r20", "r_avg", "t_avg", "terminations", "truncations")
 
 def report_suite(seeds: int) -> list[Experiment]:
     exps = []
-    for (clip, c1, c2), row in REPORT_CARTPOLE_ROWS.items():
-        lr = "1e-3" if clip == 0.1 else "1e-4"  # Table 1 (eps 0.1) uses 1e-3, Table 2 (eps 0.2) 1e-4
+    # Table 1 (eps 0.1) gives lr 1e-3 and Table 2 (eps 0.2) 1e-4, while the text calls 1e-3 common to all
+    # experiments: the eps 0.2 rows are run both ways (the `_lr1e-3` experiments).
+    grid = [(key, "1e-3" if key[0] == 0.1 else "1e-4", "") for key in REPORT_CARTPOLE_ROWS]
+    grid += [(key, "1e-3", "_lr1e-3") for key in REPORT_CARTPOLE_ROWS if key[0] == 0.2]
+    for (clip, c1, c2), lr, suffix in grid:
         flags = [*REPORT_CARTPOLE, "--learning-rate", lr, "--clip-coef", str(clip), "--vf-coef", str(c1),
                  "--ent-coef", str(c2), "--target-return", "500"]  # fmt: skip
-        exps.append(Experiment(f"cartpole_eps{clip}_c1{c1}_c2{c2}", "ppo_discrete.py", "CartPole-v1", flags, seeds,
-                               500.0, True, dict(zip(ROW_KEYS, row, strict=True))))  # fmt: skip
+        row = REPORT_CARTPOLE_ROWS[(clip, c1, c2)]
+        exps.append(Experiment(f"cartpole_eps{clip}_c1{c1}_c2{c2}{suffix}", "ppo_discrete.py", "CartPole-v1", flags,
+                               seeds, 500.0, True, dict(zip(ROW_KEYS, row, strict=True))))  # fmt: skip
     # Table 5 / Table 6: 16 epochs, minibatch 5, lr 1e-3; ~991 episodes of ~108 steps = about 107k steps.
     acrobot = ["--num-envs", "1", "--num-steps", "20", "--num-minibatches", "4", "--update-epochs", "16",
                "--learning-rate", "1e-3", "--no-anneal-lr", "--clip-coef", "0.2", "--vf-coef", "0.5",
