@@ -88,8 +88,9 @@ class Args:
     """Torch intra-op threads; 0 keeps torch's default (all cores). 1 is fastest for small MLPs: more threads
     fight the env loop for the cores."""
     torch_deterministic: bool = True
-    """Ask torch for deterministic kernels (`torch.use_deterministic_algorithms`); on CPU, runs with the same
-    seed then match exactly."""
+    """On a GPU, ask torch for deterministic kernels (`torch.use_deterministic_algorithms`). CPU runs with the
+    same seed match exactly either way: the kernels these MLPs use are deterministic there, so the call (about
+    2 s of imports) is skipped on CPU."""
     vectorization: Literal["auto", "native", "sync", "async"] = "auto"
     """How envs run in parallel: `native` (a batched implementation of the env, e.g. CartPole), `sync` (one
     process, in turn), `async` (a subprocess per env: pays off only for slow envs). `auto`: native where the
@@ -510,6 +511,16 @@ def train(args: Args) -> dict:
     num_iterations = args.total_timesteps // batch_size
     run_name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join(args.log_dir, run_name)
+    checkpoint_path = os.path.join(run_dir, "agent.pt")
+    # Ctrl-C or SIGTERM ends the run after the current iteration, with a checkpoint; a second one aborts.
+    interrupted: list[str] = []
+
+    def on_signal(signum, frame):
+        if interrupted:
+            raise KeyboardInterrupt
+        interrupted.append(signal.Signals(signum).name)
+
+    previous_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as e:
@@ -528,9 +539,9 @@ def train(args: Args) -> dict:
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    if args.torch_deterministic:
+    if args.torch_deterministic and device.type != "cpu":
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # deterministic cuBLAS needs it (torch docs)
-    torch.use_deterministic_algorithms(args.torch_deterministic)
+        torch.use_deterministic_algorithms(True)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # minibatch shuffles
@@ -548,16 +559,6 @@ def train(args: Args) -> dict:
     episode_length = np.zeros(args.num_envs, dtype=np.int64)
     recent_returns: list[float] = []
     num_episodes, global_step, solved = 0, 0, False
-    checkpoint_path = os.path.join(run_dir, "agent.pt")
-    # Ctrl-C or SIGTERM ends the run after the current iteration, with a checkpoint; a second one aborts.
-    interrupted: list[str] = []
-
-    def on_signal(signum, frame):
-        if interrupted:
-            raise KeyboardInterrupt
-        interrupted.append(signal.Signals(signum).name)
-
-    previous_handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     progress = Progress(args.total_timesteps)
     start_time = time.time()
     for iteration in range(1, num_iterations + 1):
