@@ -314,7 +314,7 @@ def main() -> None:
                 eta = (time.time() - start) / done * (len(todo) - done)
                 print(f"[{done}/{len(todo)}] {e.name} seed {s}: {record['summary'].splitlines()[-1].split(';')[0]}  "
                       f"(ETA {eta / 60:.1f} min)", flush=True)  # fmt: skip
-    summary = aggregate(exps, out_dir)
+    summary = aggregate(suite(opts.suite, opts.seeds), out_dir)  # every finished run, whatever --only says
     command = "python benchmark/run.py " + " ".join(sys.argv[1:])
     with open(os.path.join(out_dir, "results.md"), "w") as f:
         f.write(markdown(summary, opts.suite, command))
