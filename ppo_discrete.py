@@ -526,7 +526,7 @@ def train(args: Args) -> dict:
     except OSError as e:
         fail(f"--log-dir {args.log_dir!r} cannot be written: {e.strerror}")
 
-    from torch.utils.tensorboard import SummaryWriter  # imported here: it costs ~1 s at startup
+    from torch.utils.tensorboard import SummaryWriter  # only training needs it, not --help or --eval-checkpoint
 
     writer = SummaryWriter(run_dir)
     table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
