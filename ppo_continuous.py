@@ -253,17 +253,16 @@ class Agent(nn.Module):
         z = (action - mean) / self.actor_logstd.exp()
         return (-0.5 * z.square() - self.actor_logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
 
-    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample actions; return (action, log-probability, value). A few tensor ops instead of a
-        torch.distributions.Normal object, which costs more than the tiny network itself."""
+    def sample(self, obs: torch.Tensor) -> torch.Tensor:
+        """Draw actions from the policy: the rollout's only per-step network call. A few tensor ops instead
+        of a torch.distributions.Normal object, which costs more than the tiny network itself."""
         mean = self.actor(obs)  # (n, act_dim)
-        action = mean + self.actor_logstd.exp() * torch.randn_like(mean)
-        return action, self.log_prob(action, mean), self.value(obs)
+        return mean + self.actor_logstd.exp() * torch.randn_like(mean)
 
     def evaluate(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probability of given actions, entropy and value under the current parameters."""
         mean = self.actor(obs)
-        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.actor_logstd).sum().expand(mean.shape[0])
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.actor_logstd).sum().expand(mean.shape[:-1])
         return self.log_prob(action, mean), entropy, self.value(obs)
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
@@ -284,7 +283,11 @@ class RunningMeanStd:
         self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
 
     def update(self, x: np.ndarray) -> None:
-        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        # Called every step on a few rows, where np.mean and np.var cost more in their Python wrappers than
+        # in arithmetic; sum / n is what they compute, so the statistics are the same to the last bit.
+        n = x.shape[0]
+        batch_mean = x.sum(axis=0) / n
+        batch_var = np.square(x - batch_mean).sum(axis=0) / n
         total = self.count + n
         delta = batch_mean - self.mean
         self.mean = self.mean + delta * n / total
@@ -366,45 +369,37 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     flags that the next rollout starts from.
     """
     num_envs = envs.num_envs
-    obs_buf = torch.zeros((num_steps, num_envs, *envs.single_observation_space.shape), device=device)
-    actions = torch.zeros((num_steps, num_envs, *envs.single_action_space.shape), device=device)
-    logprobs = torch.zeros((num_steps, num_envs), device=device)
-    values = torch.zeros((num_steps + 1, num_envs), device=device)  # row T: bootstrap of the last step
+    # numpy buffers: a row written into a numpy array costs a fraction of a microsecond, into a torch tensor
+    # several. Row T of `obs` holds the observation the next rollout starts from, for the bootstrap value.
+    obs = np.zeros((num_steps + 1, num_envs, *envs.single_observation_space.shape), dtype=np.float32)
+    actions = np.zeros((num_steps, num_envs, *envs.single_action_space.shape), dtype=np.float32)
     rewards = np.zeros((num_steps, num_envs), dtype=np.float32)
     raw_rewards = np.zeros((num_steps, num_envs), dtype=np.float32)
     terminations = np.zeros((num_steps, num_envs), dtype=bool)
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
-    for t in range(num_steps):
-        if obs_rms is not None:
-            obs_rms.update(next_obs)
-        obs_t = torch.as_tensor(normalized(next_obs, obs_rms), dtype=torch.float32, device=device)
-        with torch.no_grad():
-            action, logprob, value = agent.act(obs_t)
-        obs_buf[t], actions[t], logprobs[t], values[t] = obs_t, action, logprob, value
-        valid[t] = ~autoreset
-        next_obs, reward, terminated, truncated, _ = envs.step(
-            to_env_action(action.cpu().numpy(), envs.single_action_space)
-        )
-        raw_rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
-        autoreset = terminated | truncated
-        rewards[t] = reward if reward_scaler is None else reward_scaler(reward, valid[t], autoreset)
+    with torch.inference_mode():
+        for t in range(num_steps):
+            if obs_rms is not None:
+                obs_rms.update(next_obs)
+            obs[t] = normalized(next_obs, obs_rms)
+            actions[t] = agent.sample(torch.from_numpy(obs[t]).to(device)).cpu().numpy()
+            valid[t] = ~autoreset
+            next_obs, reward, terminated, truncated, _ = envs.step(to_env_action(actions[t], envs.single_action_space))
+            raw_rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
+            autoreset = terminated | truncated
+            rewards[t] = reward if reward_scaler is None else reward_scaler(reward, valid[t], autoreset)
+    obs[num_steps] = normalized(next_obs, obs_rms)
+    arrays = {"obs": obs, "actions": actions, "rewards": rewards, "terminations": terminations,
+              "truncations": truncations, "valid": valid}  # fmt: skip
+    arrays["raw_rewards"] = raw_rewards
+    rollout = {key: torch.from_numpy(array).to(device) for key, array in arrays.items()}
+    # Log-probabilities and values in one batched pass over the whole rollout, rather than T small ones: the
+    # parameters have not changed since the actions were sampled, so these are the rollout policy's own.
     with torch.no_grad():
-        values[num_steps] = agent.value(
-            torch.as_tensor(normalized(next_obs, obs_rms), dtype=torch.float32, device=device)
-        )
-    rollout = {
-        "obs": obs_buf,
-        "actions": actions,
-        "logprobs": logprobs,
-        "values": values[:-1],
-        "next_values": values[1:],
-        "rewards": torch.as_tensor(rewards, device=device),
-        "raw_rewards": torch.as_tensor(raw_rewards, device=device),
-        "terminations": torch.as_tensor(terminations, device=device),
-        "truncations": torch.as_tensor(truncations, device=device),
-        "valid": torch.as_tensor(valid, device=device),
-    }
+        rollout["logprobs"], _, rollout["values"] = agent.evaluate(rollout["obs"][:-1], rollout["actions"])
+        rollout["next_values"] = torch.cat([rollout["values"][1:], agent.value(rollout["obs"][-1:])])
+    rollout["obs"] = rollout["obs"][:-1]
     return rollout, next_obs, autoreset
 
 
@@ -427,7 +422,7 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     """
     n = batch["obs"].shape[0]
     params = list(agent.parameters())
-    stats = {"clipfrac": [], "approx_kl": [], "old_approx_kl": []}
+    stats = []  # per minibatch: approx_kl, old_approx_kl, clipfrac, kept as tensors: one .tolist() at the end
     grad_steps = 0
     for _ in range(args.update_epochs):
         # tensor_split: autoreset rows were dropped, so minibatches may differ in size by one.
@@ -438,16 +433,15 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
             with torch.no_grad():
                 # Schulman's unbiased, low-variance KL estimator, (r - 1) - log r; old_approx_kl is -log r.
                 approx_kl = ((ratio - 1) - logratio).mean()
-                stats["old_approx_kl"].append((-logratio).mean().item())
-                stats["approx_kl"].append(approx_kl.item())
-                stats["clipfrac"].append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+                stats.append(torch.stack([approx_kl, -logratio.mean(), clipfrac]))
             if args.target_kl is not None and approx_kl > args.target_kl:
                 break
             mb_adv = batch["advantages"][mb]
             if args.norm_adv:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-            # Clipped surrogate (eq. 7 of the paper), as a loss to minimize.
-            pg_loss = torch.max(-mb_adv * ratio, -mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
+            # Clipped surrogate (eq. 7 of the paper), negated into a loss to minimize.
+            pg_loss = -torch.min(mb_adv * ratio, mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
             v_err = (newvalue - batch["returns"][mb]) ** 2
             if args.clip_vloss:
                 v_clipped = batch["values"][mb] + (newvalue - batch["values"][mb]).clamp(
@@ -456,10 +450,13 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
                 v_err = torch.max(v_err, (v_clipped - batch["returns"][mb]) ** 2)
             v_loss = 0.5 * v_err.mean()
             entropy_loss = entropy.mean()
-            loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
-            for name, term in (("policy_loss", pg_loss), ("value_loss", v_loss), ("entropy", entropy_loss)):
-                if not torch.isfinite(term):
-                    raise FloatingPointError(f"non-finite {name}")
+            loss = pg_loss + args.vf_coef * v_loss
+            if args.ent_coef:  # without a bonus the entropy is only logged: keep it out of the backward pass
+                loss = loss - args.ent_coef * entropy_loss
+            if not torch.isfinite(loss):  # one check per step; the terms are looked at only once it fails
+                terms = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss}
+                name = next((k for k, term in terms.items() if not torch.isfinite(term)), "loss")
+                raise FloatingPointError(f"non-finite {name}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
@@ -472,7 +469,7 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
         break  # the inner loop stopped on target_kl: leave the epoch loop too (PITFALLS 7)
     y_pred, y_true = batch["values"], batch["returns"]
     var_y = y_true.var().item()
-    out = {k: float(np.mean(v)) for k, v in stats.items()}
+    out = dict(zip(("approx_kl", "old_approx_kl", "clipfrac"), torch.stack(stats).mean(0).tolist(), strict=True))
     out["explained_variance"] = float("nan") if var_y == 0 else 1 - (y_true - y_pred).var().item() / var_y
     if grad_steps:
         out.update(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=entropy_loss.item())
