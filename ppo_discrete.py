@@ -116,6 +116,10 @@ class Args:
     policy (discrete: most likely action; continuous: mean action)."""
     eval_checkpoint: str | None = None
     """Skip training: load this checkpoint, play `eval_episodes` episodes, print mean and std of the return."""
+    resume: str | None = None
+    """Continue the run that wrote this checkpoint, with its saved flags, in its run directory (TensorBoard run
+    and episodes.csv appended): weights, optimizer, normalization statistics, RNGs, env states and counters
+    are restored, so on CPU it ends exactly as an uninterrupted run would. Needs sync or native vectorization."""
     norm_obs: bool = False
     """Normalize observations by a running mean and variance (clipped to +-10); the statistics are saved in
     the checkpoint and frozen during evaluation."""
@@ -155,6 +159,8 @@ def check_args(args: Args) -> None:
         fail(f"--total-timesteps {args.total_timesteps} is less than one rollout of {batch_size} steps; raise it")
     if args.norm_adv and batch_size // args.num_minibatches < 2:
         fail("a minibatch of 1 sample makes advantage normalization divide by zero: lower --num-minibatches")
+    if args.resume is not None and args.eval_checkpoint is not None:
+        fail("--resume and --eval-checkpoint exclude each other: give one")
     if args.device == "cuda" and not torch.cuda.is_available():
         fail("--device cuda was asked for but CUDA is not available; use --device cpu")
     if args.device == "mps" and not torch.backends.mps.is_available():
@@ -206,6 +212,65 @@ def make_envs(args: Args) -> gym.vector.VectorEnv:
         return gym.make_vec(args.env, args.num_envs, vectorization_mode="vector_entry_point")
     # Gymnasium 1.x defaults to the NEXT_STEP autoreset mode, which the rollout below is written for.
     return gym.make_vec(args.env, args.num_envs, vectorization_mode=mode)
+
+
+# A MuJoCo simulator's integration state: what mj_step reads (the MuJoCo docs' mjSTATE_INTEGRATION).
+MUJOCO_STATE = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "qfrc_applied", "xfrc_applied", "mocap_pos",
+                "mocap_quat", "userdata")  # fmt: skip
+
+
+def env_layers(envs: gym.vector.VectorEnv) -> list:
+    """The objects that hold the envs' state: a native vector env itself; a sync one and every layer (each
+    wrapper and the env) of each of its envs. Async envs live in other processes: none."""
+    if isinstance(envs, gym.vector.AsyncVectorEnv):
+        return []
+    layers = [envs]
+    for env in getattr(envs, "envs", []):
+        layers.append(env)
+        while isinstance(env, gym.Wrapper):
+            env = env.env
+            layers.append(env)
+    return layers
+
+
+def env_state(envs: gym.vector.VectorEnv) -> list[dict] | None:
+    """Snapshot every env's state for --resume, as tensors and plain values (the checkpoint stays
+    weights_only): its numeric arrays and numbers (CartPole's `state`, the time limit's step counter), its
+    numpy RNGs, and a MuJoCo env's simulator state. None under async vectorization."""
+    layers = env_layers(envs)
+    if not layers:
+        return None
+    snapshot = []
+    for layer in layers:
+        state = {}
+        for name, value in vars(layer).items():
+            if isinstance(value, np.random.Generator):
+                state[name] = {"bit_generator": value.bit_generator.state}
+            elif isinstance(value, (np.ndarray, np.generic)) and value.dtype.kind in "biuf":
+                state[name] = torch.from_numpy(np.array(value))
+            elif value is None or isinstance(value, (bool, int, float)):
+                state[name] = value
+        if hasattr(getattr(layer, "data", None), "qacc_warmstart"):
+            state["mujoco"] = {k: torch.from_numpy(np.array(getattr(layer.data, k))) for k in MUJOCO_STATE}
+        snapshot.append(state)
+    return snapshot
+
+
+def load_env_state(envs: gym.vector.VectorEnv, snapshot: list[dict]) -> None:
+    for layer, state in zip(env_layers(envs), snapshot, strict=True):
+        for name, value in state.items():
+            if name == "mujoco":
+                for key, array in value.items():
+                    if key == "time":
+                        layer.data.time = float(array)
+                    else:
+                        getattr(layer.data, key)[...] = array.numpy()
+            elif isinstance(value, dict):
+                getattr(layer, name).bit_generator.state = value["bit_generator"]
+            elif isinstance(value, torch.Tensor):
+                setattr(layer, name, value.numpy().copy()[()])  # [()]: a 0-d array back to a numpy scalar
+            else:
+                setattr(layer, name, value)
 
 
 def layer_init(layer: nn.Linear, gain: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -438,7 +503,7 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     return out
 
 
-def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int, obs_rms) -> None:
+def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int, obs_rms, loop: dict) -> None:
     """Atomic write: a crash mid-save leaves the previous checkpoint, never a truncated file."""
     state = {
         "script": SCRIPT,
@@ -447,10 +512,49 @@ def save_checkpoint(path: str, agent, optimizer, args: Args, global_step: int, o
         "args": dataclasses.asdict(args),
         "global_step": global_step,
         "obs_rms": None if obs_rms is None else obs_rms.state_dict(),
+        "loop": loop,  # for --resume: see resume_state
     }
     tmp = f"{path}.tmp"
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+def resume_state(envs, generator: torch.Generator, **loop) -> dict:
+    """What --resume needs besides the weights and statistics: the loop's counters and per-env episode
+    progress (`loop`; arrays become tensors), every RNG the run draws from, and the env states."""
+    state = {k: torch.from_numpy(np.array(v)) if isinstance(v, np.ndarray) else v for k, v in loop.items()}
+    name, keys, *rest = np.random.get_state()
+    state["rng"] = {
+        "torch": torch.get_rng_state(),
+        "generator": generator.get_state(),
+        "numpy": (name, torch.from_numpy(keys.astype(np.int64)), *rest),
+        "python": random.getstate(),
+    }
+    state["envs"] = env_state(envs)
+    return state
+
+
+def restore_run(state: dict, envs, agent, optimizer, obs_rms, generator: torch.Generator) -> dict:
+    """--resume: put a checkpoint back into freshly built objects; return the loop's counters and per-env
+    episode progress, arrays as numpy again."""
+    agent.load_state_dict(state["agent"])
+    optimizer.load_state_dict(state["optimizer"])
+    if obs_rms is not None:
+        obs_rms.load_state_dict(state["obs_rms"])
+    loop = dict(state["loop"])
+    load_env_state(envs, loop.pop("envs"))
+    rng = loop.pop("rng")
+    torch.set_rng_state(rng["torch"])
+    generator.set_state(rng["generator"])
+    name, keys, *rest = rng["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
+    random.setstate(rng["python"])
+    return {k: v.numpy().copy() if isinstance(v, torch.Tensor) else v for k, v in loop.items()}
+
+
+def saved_args(state: dict) -> Args:
+    """The Args a checkpoint was trained with (tuples come back from torch.load as lists)."""
+    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["args"].items()})
 
 
 def load_checkpoint(path: str, flag: str) -> dict:
@@ -506,12 +610,16 @@ class Progress:
         print(f"\r{line}" if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
 
 
-def train(args: Args) -> dict:
+def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
+    """Train with `args`; `resume` = (checkpoint path, its loaded contents) continues that run instead."""
     device = torch.device("cpu" if args.device == "auto" else args.device)
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
-    run_name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.log_dir, run_name)
+    if resume is None:
+        run_name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join(args.log_dir, run_name)
+    else:
+        run_dir = os.path.dirname(os.path.abspath(resume[0]))
     checkpoint_path = os.path.join(run_dir, "agent.pt")
     # Ctrl-C or SIGTERM ends the run after the current iteration, with a checkpoint; a second one aborts.
     interrupted: list[str] = []
@@ -529,12 +637,24 @@ def train(args: Args) -> dict:
 
     from torch.utils.tensorboard import SummaryWriter  # only training needs it, not --help or --eval-checkpoint
 
-    writer = SummaryWriter(run_dir)
-    table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    csv_file = open(os.path.join(run_dir, "episodes.csv"), "w", newline="")
+    resumed_step = None if resume is None else resume[1]["global_step"]
+    # A resumed run appends to its TensorBoard run; purge_step hides anything logged after the checkpoint.
+    writer = SummaryWriter(run_dir, purge_step=None if resume is None else resumed_step + 1)
+    if resume is None:
+        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    # episodes.csv: a resumed run keeps the rows up to its checkpoint (later ones, written before a crash,
+    # are about to be played again) and appends. Rewritten atomically, like the checkpoint.
+    csv_path = os.path.join(run_dir, "episodes.csv")
+    rows = [["global_step", "env_index", "return", "length", "terminated", "truncated"]]
+    if resume is not None and os.path.exists(csv_path):
+        with open(csv_path, newline="") as f:
+            rows += [row for row in list(csv.reader(f))[1:] if int(row[0]) <= resumed_step]
+    with open(f"{csv_path}.tmp", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    os.replace(f"{csv_path}.tmp", csv_path)
+    csv_file = open(csv_path, "a", newline="")
     episodes_csv = csv.writer(csv_file)
-    episodes_csv.writerow(["global_step", "env_index", "return", "length", "terminated", "truncated"])
 
     # Seeding: Python, numpy and torch here; each env is seeded through reset(seed=...) below.
     random.seed(args.seed)
@@ -559,10 +679,36 @@ def train(args: Args) -> dict:
     episode_return = np.zeros(args.num_envs)
     episode_length = np.zeros(args.num_envs, dtype=np.int64)
     recent_returns: list[float] = []
-    num_episodes, global_step, solved = 0, 0, False
+    num_episodes, global_step, solved, iteration = 0, 0, False, 0
+    if resume is not None:
+        loop = restore_run(resume[1], envs, agent, optimizer, obs_rms, generator)
+        next_obs, autoreset = loop["next_obs"], loop["autoreset"]
+        episode_return, episode_length = loop["episode_return"], loop["episode_length"]
+        recent_returns, num_episodes = list(loop["recent_returns"]), loop["num_episodes"]
+        global_step, solved, iteration = loop["global_step"], loop["solved"], loop["iteration"]
+        print(f"resuming {run_dir} at step {global_step:,} of {args.total_timesteps:,}")
+
+    def checkpoint() -> None:
+        """Write agent.pt with the loop's current state, everything --resume needs."""
+        loop = resume_state(
+            envs,
+            generator,
+            iteration=iteration,
+            global_step=global_step,
+            solved=solved,
+            num_episodes=num_episodes,
+            recent_returns=recent_returns,
+            next_obs=next_obs,
+            autoreset=autoreset,
+            episode_return=episode_return,
+            episode_length=episode_length,
+        )
+        save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms, loop)
+
     progress = Progress(args.total_timesteps)
-    start_time = time.time()
-    for iteration in range(1, num_iterations + 1):
+    start_time, start_step = time.time(), global_step
+    first_iteration, last_iteration = iteration + 1, iteration if solved else num_iterations  # solved: done
+    for iteration in range(first_iteration, last_iteration + 1):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
 
@@ -623,7 +769,7 @@ def train(args: Args) -> dict:
             sys.exit(1)
         update_end = time.perf_counter()
 
-        sps = global_step / (time.time() - start_time)
+        sps = (global_step - start_step) / (time.time() - start_time)
         recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
         progress.update(global_step, recent, sps)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -633,20 +779,20 @@ def train(args: Args) -> dict:
         for key, value in stats.items():
             writer.add_scalar(f"losses/{key}", value, global_step)
         if args.save_every and iteration % args.save_every == 0:
-            save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms)
+            checkpoint()
         if interrupted:
             break
 
     wall = time.time() - start_time
     r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
-    progress.update(global_step, r_window, global_step / wall, force=True)
+    progress.update(global_step, r_window, (global_step - start_step) / wall, force=True)
     if progress.tty:
         print(file=sys.stderr)
+    if args.save_model or args.save_every or interrupted:
+        checkpoint()
     envs.close()
     for sig, handler in previous_handlers.items():
         signal.signal(sig, handler)
-    if args.save_model or args.save_every or interrupted:
-        save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms)
     if interrupted:
         print(f"{interrupted[0]} received: stopped after {global_step:,} steps, checkpoint in {checkpoint_path}")
     csv_file.close()
@@ -677,7 +823,7 @@ def train(args: Args) -> dict:
 def evaluate_checkpoint(args: Args) -> np.ndarray:
     """`--eval-checkpoint`: rebuild the agent from the checkpoint's own args, play, report."""
     state = load_checkpoint(args.eval_checkpoint, "--eval-checkpoint")
-    saved = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in state["args"].items()})
+    saved = saved_args(state)
     check_env(saved.env, args.capture_video)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -705,6 +851,14 @@ def main() -> None:
         if args.eval_episodes == 0:
             fail("--eval-checkpoint needs --eval-episodes >= 1")
         evaluate_checkpoint(args)
+    elif args.resume is not None:
+        state = load_checkpoint(args.resume, "--resume")
+        if (state.get("loop") or {}).get("envs") is None:
+            fail(f"--resume {args.resume!r} holds no env state to continue from (async vectorization, or an "
+                 "older version of this script); it can still be evaluated with --eval-checkpoint")  # fmt: skip
+        saved = saved_args(state)
+        check_env(saved.env, saved.capture_video)
+        train(saved, resume=(args.resume, state))
     else:
         check_env(args.env, args.capture_video)
         train(args)

@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, SCRIPTS
+from conftest import ROOT, SCRIPTS, run_script
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
 
@@ -63,3 +63,41 @@ def test_non_finite_loss_stops_with_message_and_keeps_checkpoint(kind, tmp_path)
     state = torch.load(ckpt, weights_only=True)
     assert state["global_step"] == 256  # written after iteration 2, the last good one
     assert all(torch.isfinite(v).all() for v in state["agent"].values())
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
+    """A run stopped by SIGINT and continued with --resume writes the same episodes (every CSV row) and ends
+    with the same weights, optimizer and normalization statistics as one that never stopped, in the same
+    run directory. Holds wherever the signal lands, since the run always stops between iterations."""
+    flags = ["--total-timesteps", "30720", "--save-every", "1", "--eval-episodes", "0"]
+    full = run_script(FILES[kind], *flags, "--log-dir", str(tmp_path / "full"))
+    assert full.returncode == 0, full.stderr
+    cmd = [sys.executable, FILES[kind], *flags, "--log-dir", str(tmp_path / "cut")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not glob.glob(str(tmp_path / "cut" / "*" / "agent.pt")) and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "SIGINT received" in out, (out, err)
+    (ckpt,) = glob.glob(str(tmp_path / "cut" / "*" / "agent.pt"))
+    assert torch.load(ckpt, weights_only=True)["global_step"] < 30720
+    resumed = run_script(FILES[kind], "--resume", ckpt)
+    assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr
+
+    def outcome(log_dir):
+        (run_dir,) = glob.glob(str(log_dir / "*"))
+        with open(os.path.join(run_dir, "episodes.csv")) as f:
+            rows = f.read().splitlines()
+        return rows, torch.load(os.path.join(run_dir, "agent.pt"), weights_only=True)
+
+    (rows_full, state_full), (rows_cut, state_cut) = outcome(tmp_path / "full"), outcome(tmp_path / "cut")
+    assert len(rows_full) > 50 and rows_cut == rows_full
+    assert state_cut["global_step"] == state_full["global_step"] == 30720
+    for key in ("agent", "obs_rms", "reward_rms"):
+        if state_full.get(key) is not None:
+            for name, value in state_full[key].items():
+                assert torch.equal(torch.as_tensor(state_cut[key][name]), torch.as_tensor(value)), (key, name)
+    exp_avg = [s["exp_avg"] for s in state_full["optimizer"]["state"].values()]
+    assert all(torch.equal(a, s["exp_avg"]) for a, s in zip(exp_avg, state_cut["optimizer"]["state"].values()))
