@@ -73,6 +73,9 @@ BAD_INPUTS = [
     *([("discrete", ["--device", "cuda"], "CUDA is not available")] if not torch.cuda.is_available() else []),
     ("discrete", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
     ("continuous", ["--eval-checkpoint", "does/not/exist.pt"], "no such file"),
+    ("discrete", ["--resume", "does/not/exist.pt"], "no such file"),
+    ("continuous", ["--resume", "a.pt", "--eval-checkpoint", "b.pt"], "exclude each other"),
+    ("discrete", ["--log-dir", "/dev/null/runs"], "cannot be written"),  # under a file: unwritable even as root
 ]
 
 
@@ -186,19 +189,33 @@ def test_checkpoint_round_trip_in_fresh_process(kind, tmp_path):
     assert "2 episodes, return" in out.stdout
 
 
+@pytest.mark.parametrize("flag", ["--eval-checkpoint", "--resume"])
 @pytest.mark.parametrize("kind,other", [("discrete", "continuous"), ("continuous", "discrete")])
-def test_checkpoint_from_other_script_is_refused(kind, other, tmp_path):
+def test_checkpoint_from_other_script_is_refused(kind, other, flag, tmp_path):
     mod = SCRIPTS[other]
     result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
-    out = run_script(FILES[kind], "--eval-checkpoint", os.path.join(result["run_dir"], "agent.pt"))
+    out = run_script(FILES[kind], flag, os.path.join(result["run_dir"], "agent.pt"))
     assert out.returncode == 2 and FILES[other] in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
 
 
-def test_corrupt_checkpoint_is_refused(tmp_path):
+@pytest.mark.parametrize("flag", ["--eval-checkpoint", "--resume"])
+def test_corrupt_checkpoint_is_refused(flag, tmp_path):
     path = tmp_path / "agent.pt"
     path.write_bytes(b"not a checkpoint")
-    out = run_script(FILES["discrete"], "--eval-checkpoint", str(path))
+    out = run_script(FILES["discrete"], flag, str(path))
     assert out.returncode == 2 and "not a readable checkpoint" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_checkpoint_without_env_state_cannot_be_resumed(tmp_path):
+    """Async sub-envs live in other processes, so their state is not in the checkpoint: --resume says so."""
+    mod = SCRIPTS["discrete"]
+    args = mod.Args(total_timesteps=512, num_envs=2, num_steps=256, vectorization="async", log_dir=str(tmp_path),
+                    save_model=True, eval_episodes=0)  # fmt: skip
+    result = mod.train(args)
+    out = run_script(FILES["discrete"], "--resume", os.path.join(result["run_dir"], "agent.pt"))
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "no env state" in lines[0], out.stderr
 
 
 def test_reward_scaler_discount_is_gamma(tmp_path):

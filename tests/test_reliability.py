@@ -100,4 +100,6 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
             for name, value in state_full[key].items():
                 assert torch.equal(torch.as_tensor(state_cut[key][name]), torch.as_tensor(value)), (key, name)
     exp_avg = [s["exp_avg"] for s in state_full["optimizer"]["state"].values()]
-    assert all(torch.equal(a, s["exp_avg"]) for a, s in zip(exp_avg, state_cut["optimizer"]["state"].values()))
+    assert all(
+        torch.equal(a, s["exp_avg"]) for a, s in zip(exp_avg, state_cut["optimizer"]["state"].values(), strict=True)
+    )
