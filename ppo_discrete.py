@@ -214,9 +214,19 @@ def make_envs(args: Args) -> gym.vector.VectorEnv:
     return gym.make_vec(args.env, args.num_envs, vectorization_mode=mode)
 
 
-# A MuJoCo simulator's integration state: what mj_step reads (the MuJoCo docs' mjSTATE_INTEGRATION).
-MUJOCO_STATE = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "qfrc_applied", "xfrc_applied", "mocap_pos",
-                "mocap_quat", "userdata")  # fmt: skip
+def mujoco_arrays(data) -> dict:
+    """Every writable array of a MuJoCo env's MjData: positions, velocities, controls, the solver's warm start,
+    and the quantities derived from them (body positions, contact forces) that some envs read before they
+    step (Ant's and Humanoid's rewards do). With them all restored, the next step is bit-identical."""
+    arrays = {}
+    for name in dir(data):
+        try:
+            value = getattr(data, name)
+        except Exception:  # a few MjData properties raise for some models
+            continue
+        if not name.startswith("_") and isinstance(value, np.ndarray) and value.flags.writeable:
+            arrays[name] = value
+    return arrays
 
 
 def env_layers(envs: gym.vector.VectorEnv) -> list:
@@ -236,7 +246,7 @@ def env_layers(envs: gym.vector.VectorEnv) -> list:
 def env_state(envs: gym.vector.VectorEnv) -> list[dict] | None:
     """Snapshot every env's state for --resume, as tensors and plain values (the checkpoint stays
     weights_only): its numeric arrays and numbers (CartPole's `state`, the time limit's step counter), its
-    numpy RNGs, and a MuJoCo env's simulator state. None under async vectorization."""
+    numpy RNGs, and a MuJoCo env's simulator data. None under async vectorization."""
     layers = env_layers(envs)
     if not layers:
         return None
@@ -250,8 +260,9 @@ def env_state(envs: gym.vector.VectorEnv) -> list[dict] | None:
                 state[name] = torch.from_numpy(np.array(value))
             elif value is None or isinstance(value, (bool, int, float)):
                 state[name] = value
-        if hasattr(getattr(layer, "data", None), "qacc_warmstart"):
-            state["mujoco"] = {k: torch.from_numpy(np.array(getattr(layer.data, k))) for k in MUJOCO_STATE}
+        if hasattr(getattr(layer, "data", None), "qacc_warmstart"):  # a MuJoCo env: its simulator's data
+            arrays = {k: torch.from_numpy(v.copy()) for k, v in mujoco_arrays(layer.data).items()}
+            state["mujoco"] = {"time": float(layer.data.time), **arrays}
         snapshot.append(state)
     return snapshot
 
@@ -260,11 +271,10 @@ def load_env_state(envs: gym.vector.VectorEnv, snapshot: list[dict]) -> None:
     for layer, state in zip(env_layers(envs), snapshot, strict=True):
         for name, value in state.items():
             if name == "mujoco":
-                for key, array in value.items():
-                    if key == "time":
-                        layer.data.time = float(array)
-                    else:
-                        getattr(layer.data, key)[...] = array.numpy()
+                layer.data.time = value["time"]
+                for key, array in mujoco_arrays(layer.data).items():
+                    if array.shape == value[key].shape:  # the rest: per-contact scratch that mj_step rebuilds
+                        array[...] = value[key].numpy()
             elif isinstance(value, dict):
                 getattr(layer, name).bit_generator.state = value["bit_generator"]
             elif isinstance(value, torch.Tensor):
