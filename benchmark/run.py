@@ -106,11 +106,14 @@ def defaults_suite(seeds: int | None) -> list[Experiment]:
     ]
 
 
-# A starting point, not yet measured here: one env, long rollouts, wider ReLU networks, a narrower initial
-# exploration (std e^-1 of the half range) and the usual discount for locomotion.
+# One preset for all three envs: one env, long rollouts, wider ReLU networks, a narrower initial exploration
+# (std e^-0.5 of the half range) and a longer horizon than the usual 0.99. Measured on seed 1 (see
+# benchmark/README.md): gamma 0.99 left Walker2d-v5 falling after ~250 steps (last-100 mean 1,052 at 1M) where
+# 0.995 walked (4,671 at 625k); at 0.995 an initial log-std of -1 let Hopper-v5 settle on standing still
+# (return 1,000: the alive bonus) and then collapse, which -0.5 avoided.
 MUJOCO_PRESET = ["--total-timesteps", "1000000", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
-                 "--update-epochs", "10", "--learning-rate", "3e-4", "--gamma", "0.99", "--hidden-sizes", "256",
-                 "256", "--activation", "relu", "--init-log-std", "-1"]  # fmt: skip
+                 "--update-epochs", "10", "--learning-rate", "3e-4", "--gamma", "0.995", "--hidden-sizes", "256",
+                 "256", "--activation", "relu", "--init-log-std", "-0.5"]  # fmt: skip
 
 
 def mujoco_suite(seeds: int | None) -> list[Experiment]:
@@ -300,7 +303,8 @@ def main() -> None:
     exps = [e for e in suite(opts.suite, opts.seeds) if opts.only is None or opts.only in e.name]
     out_dir = os.path.join(RESULTS, opts.suite)
     os.makedirs(os.path.join(out_dir, "episodes"), exist_ok=True)
-    jobs = [(e, s) for e in exps for s in range(1, e.seeds + 1)]
+    # Seed by seed across experiments, so a suite stopped early has the first seeds of every experiment.
+    jobs = [(e, s) for s in range(1, max(e.seeds for e in exps) + 1) for e in exps if s <= e.seeds]
     todo = [(e, s) for e, s in jobs if not os.path.exists(os.path.join(out_dir, "episodes", f"{e.name}__{s}.json"))]
     if not opts.aggregate_only and todo:
         print(f"{len(jobs)} runs in suite {opts.suite!r}, {len(jobs) - len(todo)} already done, {len(todo)} to run")
