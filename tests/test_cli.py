@@ -80,12 +80,19 @@ BAD_INPUTS = [
 
 
 @pytest.mark.parametrize("kind,flags,needle", BAD_INPUTS)
-def test_bad_input_is_one_line_exit_2(kind, flags, needle):
-    out = run_script(FILES[kind], *flags)
+def test_bad_input_is_one_line_exit_2(kind, flags, needle, tmp_path):
+    """Refused before anything is built: one line, exit 2, and the log directory (with an earlier run's
+    checkpoint in it) exactly as it was: no new run directory, the old checkpoint untouched."""
+    old = tmp_path / "earlier_run" / "agent.pt"
+    old.parent.mkdir()
+    old.write_bytes(b"an earlier run's checkpoint")
+    log_dir = [] if "--log-dir" in flags else ["--log-dir", str(tmp_path)]
+    out = run_script(FILES[kind], *flags, *log_dir)
     assert out.returncode == 2, out.stderr
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
     assert needle in lines[0] and lines[0].startswith(f"{FILES[kind]}: error:")
+    assert os.listdir(tmp_path) == ["earlier_run"] and old.read_bytes() == b"an earlier run's checkpoint"
 
 
 def read_episodes(run_dir: str) -> list[dict]:
