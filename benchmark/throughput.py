@@ -5,7 +5,7 @@ Usage:
     python benchmark/throughput.py --preset pendulum     # 1 env x 2048 steps, 10 epochs x 32 minibatches
     python benchmark/throughput.py --script ppo_discrete.py --env Acrobot-v1 --flags "--num-envs 8"
 
-Measured, each as the median of `--repeats` repetitions:
+Measured, each as the median of `--repeats` repetitions of at least a second each:
     env floor       the vector env stepped with pre-sampled random actions (no torch)
     rollout floor   the script's own `collect_rollout` (env steps plus action selection), no learning
     update floor    the script's own `ppo_update` on one fixed, pre-collected batch, as env steps per second
@@ -54,11 +54,17 @@ def load_script(script: str):
     return mod
 
 
-def median_rate(fn, repeats: int) -> float:
-    """fn() -> (work done, seconds); returns the median of work / seconds."""
+def median_rate(fn, repeats: int, min_seconds: float = 1.0) -> float:
+    """fn() -> (work done, seconds). Each repetition calls fn until `min_seconds` have passed (one CartPole
+    rollout takes ~15 ms, short enough for a scheduler hiccup to halve it); returns the median of the
+    repetitions' work / seconds."""
+    fn()  # warm-up: first calls pay for lazy initialization
     rates = []
     for _ in range(repeats):
-        work, seconds = fn()
+        work, seconds = 0, 0.0
+        while seconds < min_seconds:
+            w, s = fn()
+            work, seconds = work + w, seconds + s
         rates.append(work / seconds)
     return statistics.median(rates)
 
