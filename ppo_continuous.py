@@ -852,7 +852,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     for sig, handler in previous_handlers.items():
         signal.signal(sig, handler)
     if interrupted:
-        print(f"{interrupted[0]} received: stopped after {global_step:,} steps, checkpoint in {checkpoint_path}")
+        print(f"{interrupted[0]} received: stopped at step {global_step:,}; continue with --resume {checkpoint_path}")
     csv_file.close()
     status = "solved" if solved else ("not solved" if args.target_return is not None else "done")
     status = "interrupted" if interrupted else status
