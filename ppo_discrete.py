@@ -448,6 +448,12 @@ def flatten_valid(rollout: dict, advantages: torch.Tensor, returns: torch.Tensor
     return batch
 
 
+def approx_kl(logratio: torch.Tensor) -> torch.Tensor:
+    """Schulman's unbiased, low-variance estimator of KL(old || new): the mean of (r - 1) - log r, where
+    r = new / old probability. The naive estimator, the mean of -log r, is logged as old_approx_kl."""
+    return (logratio.exp() - 1 - logratio).mean()
+
+
 def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     """K epochs of minibatch gradient steps on the clipped surrogate; returns the logged statistics.
 
@@ -458,7 +464,7 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     """
     n = batch["obs"].shape[0]
     params = list(agent.parameters())
-    stats = []  # per minibatch: approx_kl, old_approx_kl, clipfrac, kept as tensors: one .tolist() at the end
+    logratios = []  # every scored minibatch's log-ratio, for the logged statistics: computed once, at the end
     grad_steps = 0
     for _ in range(args.update_epochs):
         # tensor_split: autoreset rows were dropped, so minibatches may differ in size by one.
@@ -466,12 +472,8 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
             newlogprob, entropy, newvalue = agent.evaluate(batch["obs"][mb], batch["actions"][mb])
             logratio = newlogprob - batch["logprobs"][mb]
             ratio = logratio.exp()
-            with torch.no_grad():
-                # Schulman's unbiased, low-variance KL estimator, (r - 1) - log r; old_approx_kl is -log r.
-                approx_kl = ((ratio - 1) - logratio).mean()
-                clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
-                stats.append(torch.stack([approx_kl, -logratio.mean(), clipfrac]))
-            if args.target_kl is not None and approx_kl > args.target_kl:
+            logratios.append(logratio.detach())
+            if args.target_kl is not None and approx_kl(logratios[-1]) > args.target_kl:
                 break
             mb_adv = batch["advantages"][mb]
             if args.norm_adv:
@@ -489,15 +491,15 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
             loss = pg_loss + args.vf_coef * v_loss
             if args.ent_coef:  # without a bonus the entropy is only logged: keep it out of the backward pass
                 loss = loss - args.ent_coef * entropy_loss
-            if not torch.isfinite(loss):  # one check per step; the terms are looked at only once it fails
-                terms = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss}
-                name = next((k for k, term in terms.items() if not torch.isfinite(term)), "loss")
-                raise FloatingPointError(f"non-finite {name}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
-            if not torch.isfinite(grad_norm):  # checked before the step, so the parameters stay finite
-                raise FloatingPointError("non-finite gradient")
+            # One check per step, before the parameters move: a non-finite loss term makes the gradient
+            # non-finite too, so the terms are only looked at once it fails, to name the culprit.
+            if not torch.isfinite(grad_norm):
+                terms = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss}
+                name = next((k for k, term in terms.items() if not torch.isfinite(term)), "gradient")
+                raise FloatingPointError(f"non-finite {name}")
             optimizer.step()
             grad_steps += 1
         else:
@@ -505,7 +507,10 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
         break  # the inner loop stopped on target_kl: leave the epoch loop too (PITFALLS 7)
     y_pred, y_true = batch["values"], batch["returns"]
     var_y = y_true.var().item()
-    out = dict(zip(("approx_kl", "old_approx_kl", "clipfrac"), torch.stack(stats).mean(0).tolist(), strict=True))
+    logratio = torch.cat(logratios)
+    ratio = logratio.exp()
+    stats = [approx_kl(logratio), -logratio.mean(), ((ratio - 1.0).abs() > args.clip_coef).float().mean()]
+    out = dict(zip(("approx_kl", "old_approx_kl", "clipfrac"), torch.stack(stats).tolist(), strict=True))
     out["explained_variance"] = float("nan") if var_y == 0 else 1 - (y_true - y_pred).var().item() / var_y
     if grad_steps:
         out.update(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=entropy_loss.item())
