@@ -422,11 +422,15 @@ def compute_gae(
     not_terminated = 1.0 - terminations.float()
     not_done = 1.0 - torch.maximum(terminations, truncations).float()
     deltas = rewards + gamma * next_values * not_terminated - values
-    advantages = torch.zeros_like(rewards)
-    last = torch.zeros_like(rewards[0])
-    for t in reversed(range(rewards.shape[0])):
-        last = deltas[t] + gamma * gae_lambda * not_done[t] * last
+    # The recursion is T dependent steps on rows of num_envs floats: as numpy row ops they cost a tenth of
+    # what tensor ops do (per-op dispatch, not arithmetic), with the same float32 results.
+    deltas, decay = deltas.cpu().numpy(), (gamma * gae_lambda * not_done).cpu().numpy()
+    advantages = np.zeros_like(deltas)
+    last = np.zeros_like(deltas[0])
+    for t in reversed(range(len(deltas))):
+        last = deltas[t] + decay[t] * last
         advantages[t] = last
+    advantages = torch.from_numpy(advantages).to(values.device)
     return advantages, advantages + values
 
 
@@ -506,25 +510,28 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     logratios = []  # every scored minibatch's log-ratio, for the logged statistics: computed once, at the end
     grad_steps = 0
     for _ in range(args.update_epochs):
-        # tensor_split: autoreset rows were dropped, so minibatches may differ in size by one.
-        for mb in torch.randperm(n, generator=generator, device=batch["obs"].device).tensor_split(args.num_minibatches):
-            newlogprob, entropy, newvalue = agent.evaluate(batch["obs"][mb], batch["actions"][mb])
-            logratio = newlogprob - batch["logprobs"][mb]
+        # One shuffled copy of the batch per epoch, cut into minibatch views: a gather per key per minibatch
+        # costs more than the small MLP's matmuls. tensor_split: autoreset rows were dropped, so minibatches
+        # may differ in size by one.
+        perm = torch.randperm(n, generator=generator, device=batch["obs"].device)
+        shuffled = {key: value[perm].tensor_split(args.num_minibatches) for key, value in batch.items()}
+        for i in range(args.num_minibatches):
+            mb = {key: chunks[i] for key, chunks in shuffled.items()}
+            newlogprob, entropy, newvalue = agent.evaluate(mb["obs"], mb["actions"])
+            logratio = newlogprob - mb["logprobs"]
             ratio = logratio.exp()
             logratios.append(logratio.detach())
             if args.target_kl is not None and approx_kl(logratios[-1]) > args.target_kl:
                 break
-            mb_adv = batch["advantages"][mb]
+            mb_adv = mb["advantages"]
             if args.norm_adv:
                 mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
             # Clipped surrogate (eq. 7 of the paper), negated into a loss to minimize.
             pg_loss = -torch.min(mb_adv * ratio, mb_adv * ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)).mean()
-            v_err = (newvalue - batch["returns"][mb]) ** 2
+            v_err = (newvalue - mb["returns"]) ** 2
             if args.clip_vloss:
-                v_clipped = batch["values"][mb] + (newvalue - batch["values"][mb]).clamp(
-                    -args.clip_coef, args.clip_coef
-                )
-                v_err = torch.max(v_err, (v_clipped - batch["returns"][mb]) ** 2)
+                v_clipped = mb["values"] + (newvalue - mb["values"]).clamp(-args.clip_coef, args.clip_coef)
+                v_err = torch.max(v_err, (v_clipped - mb["returns"]) ** 2)
             v_loss = 0.5 * v_err.mean()
             entropy_loss = entropy.mean()
             loss = pg_loss + args.vf_coef * v_loss
@@ -698,7 +705,9 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
 
     resumed_step = None if resume is None else resume[1]["global_step"]
     # A resumed run appends to its TensorBoard run; purge_step hides anything logged after the checkpoint.
-    writer = SummaryWriter(run_dir, purge_step=None if resume is None else resumed_step + 1)
+    # max_queue: the default of 10 pending events makes add_scalar wait for the writer thread about every
+    # tenth call; a longer queue lets it catch up while the update runs.
+    writer = SummaryWriter(run_dir, max_queue=1000, purge_step=None if resume is None else resumed_step + 1)
     if resume is None:
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
