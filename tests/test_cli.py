@@ -7,6 +7,7 @@ import glob
 import json
 import os
 
+import numpy as np
 import pytest
 import torch
 
@@ -201,17 +202,33 @@ def test_checkpoint_round_trip_in_fresh_process(kind, tmp_path):
 def test_checkpoint_from_other_script_is_refused(kind, other, flag, tmp_path):
     mod = SCRIPTS[other]
     result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
-    out = run_script(FILES[kind], flag, os.path.join(result["run_dir"], "agent.pt"))
+    path = os.path.join(result["run_dir"], "agent.pt")
+    before = open(path, "rb").read()
+    out = run_script(FILES[kind], flag, path)
     assert out.returncode == 2 and FILES[other] in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+    assert open(path, "rb").read() == before and sorted(os.listdir(tmp_path)) == [os.path.basename(result["run_dir"])]
 
 
 @pytest.mark.parametrize("flag", ["--eval-checkpoint", "--resume"])
-def test_corrupt_checkpoint_is_refused(flag, tmp_path):
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+@pytest.mark.parametrize("damage", ["garbage", "truncated"])
+def test_corrupt_checkpoint_is_refused(kind, flag, damage, tmp_path):
+    """Not a checkpoint at all, or a real one cut off mid-write (what a non-atomic save leaves after a crash):
+    one line, exit 2, and the file left as it was."""
     path = tmp_path / "agent.pt"
-    path.write_bytes(b"not a checkpoint")
-    out = run_script(FILES["discrete"], flag, str(path))
-    assert out.returncode == 2 and "not a readable checkpoint" in out.stderr and "Traceback" not in out.stderr
+    if damage == "garbage":
+        path.write_bytes(b"not a checkpoint")
+    else:
+        mod = SCRIPTS[kind]
+        result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
+        whole = open(os.path.join(result["run_dir"], "agent.pt"), "rb").read()
+        path.write_bytes(whole[: len(whole) // 2])
+    before = path.read_bytes()
+    out = run_script(FILES[kind], flag, str(path))
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert "not a readable checkpoint" in lines[0] and path.read_bytes() == before
 
 
 def test_checkpoint_without_env_state_cannot_be_resumed(tmp_path):
@@ -226,7 +243,20 @@ def test_checkpoint_without_env_state_cannot_be_resumed(tmp_path):
 
 
 def test_reward_scaler_discount_is_gamma(tmp_path):
-    """PITFALLS 8."""
+    """PITFALLS 8: the return whose running std scales the rewards is discounted with --gamma, not a constant
+    of its own; and a finished episode's return does not leak into the next one."""
     mod = SCRIPTS["continuous"]
     result = mod.train(mod.Args(total_timesteps=512, gamma=0.93, log_dir=str(tmp_path), eval_episodes=0))
     assert result["reward_scaler"].gamma == 0.93
+    scaler = mod.RewardScaler(num_envs=1, gamma=0.93)
+    valid, done = np.ones(1, dtype=bool), np.zeros(1, dtype=bool)
+    returns = []
+    for reward in (1.0, 2.0, -1.0):
+        scaler(np.array([reward]), valid, done)
+        returns.append(float(scaler.returns[0]))
+    assert returns == pytest.approx([1.0, 0.93 + 2.0, 0.93 * 2.93 - 1.0])
+    expected = np.array(returns)  # the statistics of exactly these returns (plus the 1e-4 prior count at var 1)
+    assert scaler.rms.mean == pytest.approx(expected.mean(), rel=1e-3)
+    assert scaler.rms.var == pytest.approx(expected.var(), rel=1e-3)
+    scaler(np.array([5.0]), valid, np.ones(1, dtype=bool))
+    assert scaler.returns[0] == 0.0  # the episode ended: the next one starts its return from 0
