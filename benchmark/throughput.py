@@ -5,7 +5,8 @@ Usage:
     python benchmark/throughput.py --preset pendulum     # 1 env x 2048 steps, 10 epochs x 32 minibatches
     python benchmark/throughput.py --script ppo_discrete.py --env Acrobot-v1 --flags "--num-envs 8"
 
-Measured, each as the median of `--repeats` repetitions of at least a second each:
+Measured `--repeats` times, interleaved (floors, then a training run, per repetition), and reported as
+medians; each floor repetition runs for at least a second:
     env floor       the vector env stepped with pre-sampled random actions (no torch)
     rollout floor   the script's own `collect_rollout` (env steps plus action selection), no learning
     update floor    the script's own `ppo_update` on one fixed, pre-collected batch, as env steps per second
@@ -183,13 +184,20 @@ def main() -> None:
 
     args = tyro.cli(mod.Args, args=["--env", env, *flag_list])
     result = {"script": script, "env": env, "flags": flags, "repeats": opts.repeats}
-    result.update(floors(mod, args, opts.repeats))
-    runs = [run_training(script, env, flag_list, opts.train_steps) for _ in range(opts.repeats)]
-    for key in runs[0]:
-        result[key] = statistics.median(r[key] for r in runs)
-    harmonic = 1 / (1 / result["rollout_floor_sps"] + 1 / result["update_floor_sps"])
-    result["combined_floor_sps"] = harmonic
-    result["training_vs_floor"] = result["training_sps"] / harmonic
+    # Floors and training interleaved, one of each per repetition: this machine's speed drifts by 10-20%
+    # over minutes, and measuring all floors first and all training runs after would put that drift into
+    # the training / floor ratio.
+    reps = []
+    for _ in range(opts.repeats):
+        rep = floors(mod, args, repeats=1)
+        rep.update(run_training(script, env, flag_list, opts.train_steps))
+        rep["combined_floor_sps"] = 1 / (1 / rep["rollout_floor_sps"] + 1 / rep["update_floor_sps"])
+        rep["training_vs_floor"] = rep["training_sps"] / rep["combined_floor_sps"]
+        reps.append(rep)
+    for key in reps[0]:
+        result[key] = statistics.median(r[key] for r in reps)
+    result["per_repetition"] = reps
+    harmonic = result["combined_floor_sps"]
     if target is not None:
         result.update(time_to_solve(script, env, target, 3))
 
