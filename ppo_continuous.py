@@ -838,6 +838,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             saved = f"the last checkpoint, {checkpoint_path}, is untouched" if os.path.exists(checkpoint_path) else (
                 "no checkpoint was written")  # fmt: skip
             print(f"{SCRIPT}: error: {e} in iteration {iteration} (step {global_step:,}); {saved}", file=sys.stderr)
+            writer.close()  # what was logged up to here is what shows how it diverged: write it out
             sys.exit(1)
         update_end = time.perf_counter()
 

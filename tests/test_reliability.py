@@ -63,6 +63,12 @@ def test_non_finite_loss_stops_with_message_and_keeps_checkpoint(kind, tmp_path)
     state = torch.load(ckpt, weights_only=True)
     assert state["global_step"] == 256  # written after iteration 2, the last good one
     assert all(torch.isfinite(v).all() for v in state["agent"].values())
+    # The TensorBoard log of the good iterations is on disk, to show how the run got there.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(os.path.dirname(ckpt))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("charts/SPS")] == [128, 256]
 
 
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
