@@ -540,9 +540,10 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
-            # One check per step, before the parameters move: a non-finite loss term makes the gradient
-            # non-finite too, so the terms are only looked at once it fails, to name the culprit.
-            if not torch.isfinite(grad_norm):
+            # One check (one sync) per step, before the parameters move. The loss is in it too: a term can
+            # overflow to inf while its gradient, clipped, stays finite. The terms are looked at only once it
+            # fails, to name the culprit.
+            if not torch.isfinite(loss.detach() + grad_norm):
                 terms = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss}
                 name = next((k for k, term in terms.items() if not torch.isfinite(term)), "gradient")
                 raise FloatingPointError(f"non-finite {name}")
@@ -775,6 +776,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             episode_length=episode_length,
             reward_returns=None if reward_scaler is None else reward_scaler.returns,
         )
+        writer.flush()  # first the TensorBoard events up to this step, so a resume never finds them missing
         save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms, reward_scaler, loop)
 
     progress = Progress(args.total_timesteps)

@@ -168,3 +168,21 @@ def test_rollout_tensors_are_float32(mod):
     rollout = rollout_for(mod, args, agent, num_steps=8)
     for key in ("obs", "logprobs", "values", "next_values", "rewards"):
         assert rollout[key].dtype == torch.float32, key
+
+
+def test_overflowing_loss_term_stops_before_the_step(mod):
+    """A value loss that overflows to inf (returns of 3e19) while the gradient stays finite (--vf-coef 0 keeps
+    it out of the backward pass; the loss is 0 * inf = NaN) must stop the update with the term named, before
+    any parameter moves."""
+    is_cont = mod is SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, vf_coef=0.0)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    rollout = rollout_for(mod, args, agent, num_steps=64)
+    batch = mod.flatten_valid(rollout, torch.randn(64, 4), torch.full((64, 4), 3e19))
+    before = [p.detach().clone() for p in agent.parameters()]
+    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    with pytest.raises(FloatingPointError, match="non-finite value_loss"):
+        mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+    assert all(torch.equal(b, p) for b, p in zip(before, agent.parameters(), strict=True))

@@ -202,12 +202,16 @@ def test_checkpoint_round_trip_in_fresh_process(kind, tmp_path):
 def test_checkpoint_from_other_script_is_refused(kind, other, flag, tmp_path):
     mod = SCRIPTS[other]
     result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
-    path = os.path.join(result["run_dir"], "agent.pt")
-    before = open(path, "rb").read()
-    out = run_script(FILES[kind], flag, path)
+    run_dir = result["run_dir"]
+
+    def contents():  # a refused --resume must not touch the run it was pointed at (it would write into it)
+        return {name: open(os.path.join(run_dir, name), "rb").read() for name in sorted(os.listdir(run_dir))}
+
+    before = contents()
+    out = run_script(FILES[kind], flag, os.path.join(run_dir, "agent.pt"))
     assert out.returncode == 2 and FILES[other] in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
-    assert open(path, "rb").read() == before and sorted(os.listdir(tmp_path)) == [os.path.basename(result["run_dir"])]
+    assert contents() == before
 
 
 @pytest.mark.parametrize("flag", ["--eval-checkpoint", "--resume"])
