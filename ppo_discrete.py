@@ -452,6 +452,51 @@ def flatten_valid(rollout: dict, advantages: torch.Tensor, returns: torch.Tensor
     return batch
 
 
+class Adam:
+    """Adam (Kingma & Ba 2015) with global-norm gradient clipping: bit for bit what torch.optim.Adam(fused=True)
+    and nn.utils.clip_grad_norm_ compute (a test checks), on the same kernels they call. Why not them: building
+    a torch.optim optimizer imports torch._dynamo (about 1 s and 70 MB, a fifth of the time CartPole takes to
+    solve), and their Python wrappers cost ~100 µs per gradient step, a tenth of the whole step here."""
+
+    def __init__(self, params, lr: float, eps: float, betas: tuple[float, float] = (0.9, 0.999)):
+        self.params, self.lr, self.eps, self.betas = list(params), lr, eps, betas
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        # One step counter for all tensors, float32 on their device, as the fused kernel expects.
+        self.steps = torch.zeros((), dtype=torch.float32, device=self.params[0].device)
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None  # rather than zeroing: backward then writes the gradient instead of adding to it
+
+    @torch.no_grad()
+    def clip_grad_norm(self, max_norm: float) -> torch.Tensor:
+        """Scale all gradients by one factor so that their joint L2 norm is at most `max_norm`; return the norm
+        before clipping."""
+        grads = [p.grad for p in self.params]
+        norm = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+        torch._foreach_mul_(grads, torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        return norm
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.steps += 1
+        grads = [p.grad for p in self.params]
+        torch._fused_adam_(self.params, grads, self.exp_avg, self.exp_avg_sq, [], [self.steps] * len(self.params),
+                           lr=self.lr, beta1=self.betas[0], beta2=self.betas[1], eps=self.eps, weight_decay=0.0,
+                           amsgrad=False, maximize=False)  # fmt: skip
+
+    def state_dict(self) -> dict:
+        return {"steps": self.steps, "exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq, "lr": self.lr}
+
+    def load_state_dict(self, state: dict) -> None:
+        with torch.no_grad():
+            self.steps.copy_(state["steps"])
+            for mine, saved in zip(self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"], strict=True):
+                mine.copy_(saved)
+        self.lr = state["lr"]
+
+
 def approx_kl(logratio: torch.Tensor) -> torch.Tensor:
     """Schulman's unbiased, low-variance estimator of KL(old || new): the mean of (r - 1) - log r, where
     r = new / old probability. The naive estimator, the mean of -log r, is logged as old_approx_kl."""
@@ -467,7 +512,6 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
     the step would change.
     """
     n = batch["obs"].shape[0]
-    params = list(agent.parameters())
     logratios = []  # every scored minibatch's log-ratio, for the logged statistics: computed once, at the end
     grad_steps = 0
     for _ in range(args.update_epochs):
@@ -498,9 +542,9 @@ def ppo_update(agent, optimizer, batch, args, generator) -> dict:
             loss = pg_loss + args.vf_coef * v_loss
             if args.ent_coef:  # without a bonus the entropy is only logged: keep it out of the backward pass
                 loss = loss - args.ent_coef * entropy_loss
-            optimizer.zero_grad(set_to_none=True)
+            optimizer.zero_grad()
             loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+            grad_norm = optimizer.clip_grad_norm(args.max_grad_norm)
             # One check (one sync) per step, before the parameters move. The loss is in it too: a term can
             # overflow to inf while its gradient, clipped, stays finite. The terms are looked at only once it
             # fails, to name the culprit.
@@ -695,9 +739,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     envs = make_envs(args)
     agent = Agent(envs.single_observation_space, envs.single_action_space, args).to(device)
     obs_rms = RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None
-    # eps 1e-5: detail 3 of the 37. The fused kernel takes ~20% off a small-MLP gradient step on CPU.
-    fused = device.type in ("cpu", "cuda")
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=fused)
+    optimizer = Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)  # eps 1e-5: detail 3 of the 37
 
     next_obs, _ = envs.reset(seed=args.seed)
     autoreset = np.zeros(args.num_envs, dtype=bool)
@@ -736,7 +778,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     first_iteration, last_iteration = iteration + 1, iteration if solved else num_iterations  # solved: done
     for iteration in range(first_iteration, last_iteration + 1):
         if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+            optimizer.lr = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
 
         rollout_start = time.perf_counter()
         rollout, next_obs, autoreset = collect_rollout(
@@ -799,7 +841,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
         sps = (global_step - start_step) / (time.time() - start_time)
         recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
         progress.update(global_step, recent, sps)
-        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.lr, global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)  # env steps, acting, GAE
         writer.add_scalar("perf/update_seconds", update_end - update_start, global_step)
@@ -882,6 +924,9 @@ def main() -> None:
         if (state.get("loop") or {}).get("envs") is None:
             fail(f"--resume {args.resume!r} holds no env state to continue from (async vectorization, or an "
                  "older version of this script); it can still be evaluated with --eval-checkpoint")  # fmt: skip
+        if "exp_avg" not in (state.get("optimizer") or {}):
+            fail(f"--resume {args.resume!r} holds the optimizer state of an older version of this script "
+                 "(torch.optim's); it can still be evaluated with --eval-checkpoint")  # fmt: skip
         saved = saved_args(state)
         check_env(saved.env, saved.capture_video)
         train(saved, resume=(args.resume, state))

@@ -104,7 +104,7 @@ def floors(mod, args, repeats: int) -> dict:
     adv, ret = mod.compute_gae(r["rewards"], r["values"], r["next_values"], r["terminations"], r["truncations"],
                                args.gamma, args.gae_lambda)  # fmt: skip
     fixed = mod.flatten_valid(r, adv, ret)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = mod.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     generator = torch.Generator().manual_seed(0)
 
     def update_floor():

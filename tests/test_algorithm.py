@@ -150,7 +150,7 @@ def test_target_kl_stops_after_one_gradient_step(mod):
     rollout = rollout_for(mod, args, agent, num_steps=64)
     advantages = torch.randn(64, 4)
     batch = mod.flatten_valid(rollout, advantages, advantages)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    optimizer = mod.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
     stats = mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
     assert stats["grad_steps"] == 1
     args.target_kl = None
@@ -182,7 +182,62 @@ def test_overflowing_loss_term_stops_before_the_step(mod):
     rollout = rollout_for(mod, args, agent, num_steps=64)
     batch = mod.flatten_valid(rollout, torch.randn(64, 4), torch.full((64, 4), 3e19))
     before = [p.detach().clone() for p in agent.parameters()]
-    optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3)
+    optimizer = mod.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
     with pytest.raises(FloatingPointError, match="non-finite value_loss"):
         mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
     assert all(torch.equal(b, p) for b, p in zip(before, agent.parameters(), strict=True))
+
+
+def test_adam_matches_torch_optim_bit_for_bit(mod):
+    """The script's Adam and clipping against torch.optim.Adam(fused=True) and nn.utils.clip_grad_norm_, which
+    it replaces for speed: 60 steps with a changing learning rate, clipping on most and off on some, identical
+    to the last bit in the parameters, the moments and the returned norms; and a state_dict round trip into a
+    fresh optimizer carries on identically."""
+    is_cont = mod is SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2)
+    envs = mod.make_envs(args)
+    space = envs.single_observation_space, envs.single_action_space
+    envs.close()
+    agents = []
+    for _ in range(3):
+        torch.manual_seed(0)
+        agents.append(mod.Agent(*space, args))
+    theirs = torch.optim.Adam(agents[0].parameters(), lr=1e-3, eps=1e-5, fused=True)
+    ours = mod.Adam(agents[1].parameters(), lr=1e-3, eps=1e-5)
+    resumed = None
+    obs = torch.randn(256, space[0].shape[0])
+    actions = torch.randn(256, space[1].shape[0]) if is_cont else torch.randint(0, int(space[1].n), (256,))
+    clipped = 0
+    for step in range(60):
+        if step == 30:  # the third agent takes over from the second's saved state
+            agents[2].load_state_dict(agents[1].state_dict())
+            resumed = mod.Adam(agents[2].parameters(), lr=1e-3, eps=1e-5)
+            resumed.load_state_dict(ours.state_dict())
+        lr = 1e-3 * (1 - step / 60)
+        theirs.param_groups[0]["lr"] = ours.lr = lr
+        if resumed is not None:
+            resumed.lr = lr
+        max_norm, norms = (1e6 if step % 3 == 0 else 0.5), []
+        for agent, opt in zip(agents, (theirs, ours, resumed), strict=True):
+            if opt is None:
+                continue
+            logp, entropy, value = agent.evaluate(obs[step:], actions[step:])
+            loss = (value - 3.0).pow(2).mean() - logp.mean() * (step % 7) - entropy.mean()
+            opt.zero_grad()
+            loss.backward()
+            if opt is theirs:
+                norms.append(torch.nn.utils.clip_grad_norm_(list(agent.parameters()), max_norm))
+            else:
+                norms.append(opt.clip_grad_norm(max_norm))
+            opt.step()
+        assert all(torch.equal(norms[0], n) for n in norms[1:]), step
+        clipped += bool(norms[0] > max_norm)
+        for a, b in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
+            assert torch.equal(a, b), step
+    assert clipped == 40  # every step but each third
+    for a, b in zip(agents[1].parameters(), agents[2].parameters(), strict=True):
+        assert torch.equal(a, b)
+    state = theirs.state_dict()["state"]
+    for i in range(len(ours.params)):
+        assert torch.equal(state[i]["exp_avg"], ours.exp_avg[i])
+        assert torch.equal(state[i]["exp_avg_sq"], ours.exp_avg_sq[i])

@@ -246,6 +246,25 @@ def test_checkpoint_without_env_state_cannot_be_resumed(tmp_path):
     assert out.returncode == 2 and len(lines) == 1 and "no env state" in lines[0], out.stderr
 
 
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_checkpoint_with_torch_optim_state_cannot_be_resumed(kind, tmp_path):
+    """Checkpoints of the versions that used torch.optim.Adam hold its state_dict layout: --resume says so in one
+    line and leaves the file alone; --eval-checkpoint, which needs only the weights, still plays it."""
+    mod = SCRIPTS[kind]
+    result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
+    path = os.path.join(result["run_dir"], "agent.pt")
+    state = torch.load(path, weights_only=True)
+    state["optimizer"] = torch.optim.Adam(result["agent"].parameters()).state_dict()
+    torch.save(state, path)
+    before = open(path, "rb").read()
+    out = run_script(FILES[kind], "--resume", path)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "older version" in lines[0], out.stderr
+    assert open(path, "rb").read() == before
+    out = run_script(FILES[kind], "--eval-checkpoint", path, "--eval-episodes", "1")
+    assert out.returncode == 0 and "1 episodes, return" in out.stdout, out.stderr
+
+
 def test_reward_scaler_discount_is_gamma(tmp_path):
     """PITFALLS 8: the return whose running std scales the rewards is discounted with --gamma, not a constant
     of its own; and a finished episode's return does not leak into the next one."""

@@ -105,7 +105,7 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
         if state_full.get(key) is not None:
             for name, value in state_full[key].items():
                 assert torch.equal(torch.as_tensor(state_cut[key][name]), torch.as_tensor(value)), (key, name)
-    exp_avg = [s["exp_avg"] for s in state_full["optimizer"]["state"].values()]
-    assert all(
-        torch.equal(a, s["exp_avg"]) for a, s in zip(exp_avg, state_cut["optimizer"]["state"].values(), strict=True)
-    )
+    opt_full, opt_cut = state_full["optimizer"], state_cut["optimizer"]
+    assert torch.equal(opt_full["steps"], opt_cut["steps"]) and opt_full["lr"] == opt_cut["lr"]
+    for key in ("exp_avg", "exp_avg_sq"):
+        assert all(torch.equal(a, b) for a, b in zip(opt_full[key], opt_cut[key], strict=True)), key
