@@ -706,9 +706,23 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
 
     resumed_step = None if resume is None else resume[1]["global_step"]
     # A resumed run appends to its TensorBoard run; purge_step hides anything logged after the checkpoint.
-    # max_queue: the default of 10 pending events makes add_scalar wait for the writer thread about every
-    # tenth call; a longer queue lets it catch up while the update runs.
+    # max_queue: a batch of scalars (below) is queued without waiting on the writer thread every tenth event.
     writer = SummaryWriter(run_dir, max_queue=1000, purge_step=None if resume is None else resumed_step + 1)
+    # Scalars wait here and go to the writer in one batch about once a second, with the time they were logged
+    # at. The writer's thread checksums every event in pure Python; handed events one by one it woke up a few
+    # dozen times per iteration, and each wake-up slowed this thread for ~10 ms after it: the rollout and the
+    # update ran about 25% slower on a 2-core machine.
+    scalars: list[tuple[str, float, int, float]] = []  # tag, value, step, wall time
+
+    def log(tag: str, value: float, step: int) -> None:
+        scalars.append((tag, value, step, time.time()))
+
+    def write_scalars() -> None:
+        for tag, value, step, wall in scalars:
+            writer.add_scalar(tag, value, step, walltime=wall)
+        scalars.clear()
+        writer.flush()
+
     if resume is None:
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
@@ -770,7 +784,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             episode_return=episode_return,
             episode_length=episode_length,
         )
-        writer.flush()  # first the TensorBoard events up to this step, so a resume never finds them missing
+        write_scalars()  # first the TensorBoard events up to this step, so a resume never finds them missing
         save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms, loop)
 
     progress = Progress(args.total_timesteps)
@@ -798,8 +812,8 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
                 step = global_step + (t + 1) * args.num_envs
                 ret, length = float(episode_return[i]), int(episode_length[i])
                 episodes_csv.writerow([step, i, ret, length, int(terms[t, i]), int(not terms[t, i])])
-                writer.add_scalar("charts/episodic_return", ret, step)
-                writer.add_scalar("charts/episodic_length", length, step)
+                log("charts/episodic_return", ret, step)
+                log("charts/episodic_length", length, step)
                 recent_returns.append(ret)
                 num_episodes += 1
                 episode_return[i], episode_length[i] = 0.0, 0
@@ -834,24 +848,28 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             saved = f"the last checkpoint, {checkpoint_path}, is untouched" if os.path.exists(checkpoint_path) else (
                 "no checkpoint was written")  # fmt: skip
             print(f"{SCRIPT}: error: {e} in iteration {iteration} (step {global_step:,}); {saved}", file=sys.stderr)
-            writer.close()  # what was logged up to here is what shows how it diverged: write it out
+            write_scalars()  # what was logged up to here is what shows how it diverged: write it out
+            writer.close()
             sys.exit(1)
         update_end = time.perf_counter()
 
         sps = (global_step - start_step) / (time.time() - start_time)
         recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
         progress.update(global_step, recent, sps)
-        writer.add_scalar("charts/learning_rate", optimizer.lr, global_step)
-        writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)  # env steps, acting, GAE
-        writer.add_scalar("perf/update_seconds", update_end - update_start, global_step)
+        log("charts/learning_rate", optimizer.lr, global_step)
+        log("charts/SPS", sps, global_step)
+        log("perf/rollout_seconds", update_start - rollout_start, global_step)  # env steps, acting, GAE
+        log("perf/update_seconds", update_end - update_start, global_step)
         for key, value in stats.items():
-            writer.add_scalar(f"losses/{key}", value, global_step)
+            log(f"losses/{key}", value, global_step)
+        if time.time() - scalars[0][3] >= 1.0:  # the oldest waiting scalar is a second old
+            write_scalars()
         if args.save_every and iteration % args.save_every == 0:
             checkpoint()
         if interrupted:
             break
 
+    write_scalars()
     wall = time.time() - start_time
     r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
     progress.update(global_step, r_window, (global_step - start_step) / wall, force=True)

@@ -116,6 +116,11 @@ def test_short_run_writes_tensorboard_and_csv(kind, tmp_path):
                 "losses/old_approx_kl", "losses/clipfrac", "losses/explained_variance"]:  # fmt: skip
         assert tag in tags, tag
     assert acc.Tags()["tensors"], "hyperparameter text table missing"
+    # Scalars reach the writer in batches, each event with the time it was logged at, not its batch's: one per
+    # iteration, an iteration apart (benchmark/throughput.py reads SPS off them), not microseconds.
+    sps = acc.Scalars("charts/SPS")
+    assert [e.step for e in sps] == list(range(2048 // len(sps), 2049, 2048 // len(sps))) and len(sps) >= 2
+    assert all(b.wall_time - a.wall_time > 5e-3 for a, b in zip(sps[:-1], sps[1:], strict=True))
     rows = read_episodes(run_dir)
     assert list(rows[0]) == ["global_step", "env_index", "return", "length", "terminated", "truncated"]
     assert all(int(r["terminated"]) + int(r["truncated"]) == 1 for r in rows)
