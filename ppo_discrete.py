@@ -27,6 +27,7 @@ import random
 import signal
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -297,6 +298,22 @@ def mlp(sizes: list[int], activation: type[nn.Module], out_gain: float) -> nn.Se
     return nn.Sequential(*layers)
 
 
+def as_function(net: nn.Sequential) -> Callable[[torch.Tensor], torch.Tensor]:
+    """`net` as a plain function: the same ops in the same order, so the same results (a test checks), for the
+    rollout's per-step calls on a few rows. There nn.Module's call machinery (hook checks and parameter lookups
+    in every layer) costs as much as the arithmetic: acting takes a fifth less time. It holds the parameters
+    themselves, which the optimizer updates in place, so it stays current."""
+    activations = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu}
+    layers = [(m.weight, m.bias) if isinstance(m, nn.Linear) else activations[type(m)] for m in net]
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for layer in layers:
+            x = nn.functional.linear(x, *layer) if isinstance(layer, tuple) else layer(x)
+        return x
+
+    return forward
+
+
 class Agent(nn.Module):
     """Separate actor and critic MLPs; the policy is a Categorical distribution over the actor's logits."""
 
@@ -309,14 +326,6 @@ class Agent(nn.Module):
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
-
-    def sample(self, obs: torch.Tensor) -> torch.Tensor:
-        """Draw actions from the policy: the rollout's only per-step network call. A few tensor ops instead
-        of a torch.distributions.Categorical object, which costs more than the tiny network itself."""
-        # Gumbel-max trick: argmax(logits + Gumbel noise) is a sample from softmax(logits), in a third of the
-        # time torch.multinomial takes on a few rows.
-        logits = self.actor(obs)
-        return (logits - torch.empty_like(logits).exponential_().log()).argmax(-1)
 
     def evaluate(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Log-probability of given actions, entropy and value under the current parameters."""
@@ -421,11 +430,19 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
     with torch.inference_mode():
+        # Acting is the rollout's only per-step network call, on a few rows: the actor as a plain function, and
+        # the sampling noise of all T steps drawn at once. Those are the same numbers, in the same order, as T
+        # draws of one step each (torch's CPU generator fills a tensor in sequence).
+        actor = as_function(agent.actor)
+        gumbel = -torch.empty(num_steps, num_envs, envs.single_action_space.n, device=device).exponential_().log()
         for t in range(num_steps):
             if obs_rms is not None:
                 obs_rms.update(next_obs)
             obs[t] = normalized(next_obs, obs_rms)
-            actions[t] = agent.sample(torch.from_numpy(obs[t]).to(device)).cpu().numpy()
+            logits = actor(torch.from_numpy(obs[t]).to(device))
+            # Gumbel-max trick: argmax(logits + g), g = -log(e) with e ~ Exponential(1), is a sample from
+            # softmax(logits), in a third of torch.multinomial's time; a Categorical object costs more than the net.
+            actions[t] = (logits + gumbel[t]).argmax(-1).cpu().numpy()
             valid[t] = ~autoreset
             next_obs, reward, terminated, truncated, _ = envs.step(actions[t])
             rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
@@ -456,7 +473,8 @@ class Adam:
     """Adam (Kingma & Ba 2015) with global-norm gradient clipping: bit for bit what torch.optim.Adam(fused=True)
     and nn.utils.clip_grad_norm_ compute (a test checks), on the same kernels they call. Why not them: building
     a torch.optim optimizer imports torch._dynamo (about 1 s and 70 MB, a fifth of the time CartPole takes to
-    solve), and their Python wrappers cost ~100 µs per gradient step, a tenth of the whole step here."""
+    solve), and their Python wrappers cost ~100 µs per gradient step, a tenth of the whole step here. Unlike
+    torch.optim it expects a gradient on every parameter (the PPO loss reaches them all)."""
 
     def __init__(self, params, lr: float, eps: float, betas: tuple[float, float] = (0.9, 0.999)):
         self.params, self.lr, self.eps, self.betas = list(params), lr, eps, betas

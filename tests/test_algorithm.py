@@ -241,3 +241,25 @@ def test_adam_matches_torch_optim_bit_for_bit(mod):
     for i in range(len(ours.params)):
         assert torch.equal(state[i]["exp_avg"], ours.exp_avg[i])
         assert torch.equal(state[i]["exp_avg_sq"], ours.exp_avg_sq[i])
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_actor_as_function_matches_the_module(mod, activation):
+    """The rollout acts through `as_function(agent.actor)`: the same numbers as the module, to the last bit, on
+    the few rows it sees per step and on a batch, before and after the optimizer has moved the parameters."""
+    is_cont = mod is SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2, activation=activation)
+    args.hidden_sizes = (64, 32, 16)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    actor = mod.as_function(agent.actor)
+    obs = torch.randn(256, agent.actor[0].in_features) * 3
+    for rows in (1, 4, 256):
+        assert torch.equal(actor(obs[:rows]), agent.actor(obs[:rows]))
+    optimizer = mod.Adam(agent.parameters(), lr=0.1, eps=1e-5)
+    before = actor(obs).detach().clone()
+    (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
+    optimizer.step()
+    after = actor(obs)
+    assert not torch.equal(after, before) and torch.equal(after, agent.actor(obs))
