@@ -720,7 +720,9 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     except OSError as e:
         fail(f"--log-dir {args.log_dir!r} cannot be written: {e.strerror}")
 
-    from torch.utils.tensorboard import SummaryWriter  # only training needs it, not --help or --eval-checkpoint
+    # Only training needs these, not --help or --eval-checkpoint.
+    from tensorboard.compat.proto.summary_pb2 import Summary
+    from torch.utils.tensorboard import SummaryWriter
 
     resumed_step = None if resume is None else resume[1]["global_step"]
     # A resumed run appends to its TensorBoard run; purge_step hides anything logged after the checkpoint.
@@ -736,8 +738,13 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
         scalars.append((tag, value, step, time.time()))
 
     def write_scalars() -> None:
+        # One event per step holding all of that step's scalars, which TensorBoard reads as if each had its own:
+        # an event costs ~70 µs to write whatever its size, and an iteration logs a dozen at one step.
+        steps: dict[int, tuple[float, list]] = {}
         for tag, value, step, wall in scalars:
-            writer.add_scalar(tag, value, step, walltime=wall)
+            steps.setdefault(step, (wall, []))[1].append(Summary.Value(tag=tag, simple_value=value))
+        for step, (wall, values) in steps.items():
+            writer.file_writer.add_summary(Summary(value=values), step, wall)
         scalars.clear()
         writer.flush()
 
@@ -822,10 +829,12 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
         valid = rollout["valid"].cpu().numpy()
         ends = (rollout["terminations"] | rollout["truncations"]).cpu().numpy()
         terms = rollout["terminations"].cpu().numpy()
-        steps_used = batch_size
+        steps_used, any_end = batch_size, ends.any(axis=1).tolist()
         for t in range(args.num_steps):
             episode_return += rewards[t]
             episode_length += valid[t]
+            if not any_end[t]:  # most steps end no episode; np.flatnonzero would cost more than the sums
+                continue
             for i in np.flatnonzero(ends[t]):
                 step = global_step + (t + 1) * args.num_envs
                 ret, length = float(episode_return[i]), int(episode_length[i])
