@@ -303,8 +303,8 @@ def as_function(net: nn.Sequential) -> Callable[[torch.Tensor], torch.Tensor]:
     rollout's per-step calls on a few rows. There nn.Module's call machinery (hook checks and parameter lookups
     in every layer) costs as much as the arithmetic: acting takes a fifth less time. It holds the parameters
     themselves, which the optimizer updates in place, so it stays current."""
-    activations = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu}
-    layers = [(m.weight, m.bias) if isinstance(m, nn.Linear) else activations[type(m)] for m in net]
+    activations = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu}  # any other layer is called as the module it is
+    layers = [(m.weight, m.bias) if isinstance(m, nn.Linear) else activations.get(type(m), m) for m in net]
 
     def forward(x: torch.Tensor) -> torch.Tensor:
         for layer in layers:
@@ -431,8 +431,8 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     valid = np.zeros((num_steps, num_envs), dtype=bool)
     with torch.inference_mode():
         # Acting is the rollout's only per-step network call, on a few rows: the actor as a plain function, and
-        # the sampling noise of all T steps drawn at once. Those are the same numbers, in the same order, as T
-        # draws of one step each (torch's CPU generator fills a tensor in sequence).
+        # the sampling noise of all T steps drawn at once. On CPU those are the same numbers, in the same order,
+        # as T draws of one step each, since exponential_ fills a tensor in sequence (a test checks).
         actor = as_function(agent.actor)
         gumbel = -torch.empty(num_steps, num_envs, envs.single_action_space.n, device=device).exponential_().log()
         for t in range(num_steps):
@@ -470,11 +470,13 @@ def flatten_valid(rollout: dict, advantages: torch.Tensor, returns: torch.Tensor
 
 
 class Adam:
-    """Adam (Kingma & Ba 2015) with global-norm gradient clipping: bit for bit what torch.optim.Adam(fused=True)
-    and nn.utils.clip_grad_norm_ compute (a test checks), on the same kernels they call. Why not them: building
-    a torch.optim optimizer imports torch._dynamo (about 1 s and 70 MB, a fifth of the time CartPole takes to
-    solve), and their Python wrappers cost ~100 µs per gradient step, a tenth of the whole step here. Unlike
-    torch.optim it expects a gradient on every parameter (the PPO loss reaches them all)."""
+    """Adam (Kingma & Ba 2015) with global-norm gradient clipping: what torch.optim.Adam(fused=True) and
+    nn.utils.clip_grad_norm_ compute, on the kernels they call (on CPU bit for bit; a test checks). Why not them:
+    building a torch.optim optimizer imports torch._dynamo (about 1 s and 70 MB, a fifth of the time CartPole
+    takes to solve), and their Python wrappers cost ~100 µs per gradient step, a tenth of the whole step here.
+    `torch._fused_adam_` and `torch._foreach_*` are private ops: should a torch release change them, that test
+    fails, and `torch.optim.Adam(params, lr=lr, eps=eps, fused=True)` with `clip_grad_norm_` is the drop-in
+    replacement. Unlike torch.optim it expects a gradient on every parameter (the PPO loss reaches them all)."""
 
     def __init__(self, params, lr: float, eps: float, betas: tuple[float, float] = (0.9, 0.999)):
         self.params, self.lr, self.eps, self.betas = list(params), lr, eps, betas
@@ -726,26 +728,25 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
 
     resumed_step = None if resume is None else resume[1]["global_step"]
     # A resumed run appends to its TensorBoard run; purge_step hides anything logged after the checkpoint.
-    # max_queue: a batch of scalars (below) is queued without waiting on the writer thread every tenth event.
+    # max_queue: room for a whole batch of events (below), so handing one over never waits on the writer thread.
     writer = SummaryWriter(run_dir, max_queue=1000, purge_step=None if resume is None else resumed_step + 1)
-    # Scalars wait here and go to the writer in one batch about once a second, with the time they were logged
-    # at. The writer's thread checksums every event in pure Python; handed events one by one it woke up a few
-    # dozen times per iteration, and each wake-up slowed this thread for ~10 ms after it: the rollout and the
-    # update ran about 25% slower on a 2-core machine.
-    scalars: list[tuple[str, float, int, float]] = []  # tag, value, step, wall time
+    # Logged scalars wait here and go to the writer in one batch about once a second, each event with the time
+    # it was logged at. The writer's thread checksums every event in pure Python; handed events one by one it
+    # woke up a few dozen times per iteration, and each wake-up slowed this thread for ~10 ms after it: the
+    # rollout and the update ran about 25% slower on a 2-core machine.
+    events: list[tuple[int, float, dict[str, float]]] = []  # step, wall time, {tag: value}
 
-    def log(tag: str, value: float, step: int) -> None:
-        scalars.append((tag, value, step, time.time()))
+    def log(step: int, values: dict[str, float]) -> None:
+        """Queue one TensorBoard event holding several scalars of one step (read back as if each had its own:
+        an event costs ~70 µs to write whatever its size, and an iteration logs a dozen scalars)."""
+        events.append((step, time.time(), values))
 
-    def write_scalars() -> None:
-        # One event per step holding all of that step's scalars, which TensorBoard reads as if each had its own:
-        # an event costs ~70 µs to write whatever its size, and an iteration logs a dozen at one step.
-        steps: dict[int, tuple[float, list]] = {}
-        for tag, value, step, wall in scalars:
-            steps.setdefault(step, (wall, []))[1].append(Summary.Value(tag=tag, simple_value=value))
-        for step, (wall, values) in steps.items():
-            writer.file_writer.add_summary(Summary(value=values), step, wall)
-        scalars.clear()
+    def write_events() -> None:
+        # Summary protos and `file_writer.add_summary` are what `add_scalar` builds on, one scalar at a time.
+        for step, wall, values in events:
+            summary = Summary(value=[Summary.Value(tag=tag, simple_value=value) for tag, value in values.items()])
+            writer.file_writer.add_summary(summary, step, wall)
+        events.clear()
         writer.flush()
 
     if resume is None:
@@ -809,7 +810,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             episode_return=episode_return,
             episode_length=episode_length,
         )
-        write_scalars()  # first the TensorBoard events up to this step, so a resume never finds them missing
+        write_events()  # first the TensorBoard events up to this step, so a resume never finds them missing
         save_checkpoint(checkpoint_path, agent, optimizer, args, global_step, obs_rms, loop)
 
     progress = Progress(args.total_timesteps)
@@ -839,8 +840,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
                 step = global_step + (t + 1) * args.num_envs
                 ret, length = float(episode_return[i]), int(episode_length[i])
                 episodes_csv.writerow([step, i, ret, length, int(terms[t, i]), int(not terms[t, i])])
-                log("charts/episodic_return", ret, step)
-                log("charts/episodic_length", length, step)
+                log(step, {"charts/episodic_return": ret, "charts/episodic_length": length})
                 recent_returns.append(ret)
                 num_episodes += 1
                 episode_return[i], episode_length[i] = 0.0, 0
@@ -875,7 +875,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             saved = f"the last checkpoint, {checkpoint_path}, is untouched" if os.path.exists(checkpoint_path) else (
                 "no checkpoint was written")  # fmt: skip
             print(f"{SCRIPT}: error: {e} in iteration {iteration} (step {global_step:,}); {saved}", file=sys.stderr)
-            write_scalars()  # what was logged up to here is what shows how it diverged: write it out
+            write_events()  # what was logged up to here is what shows how it diverged: write it out
             writer.close()
             sys.exit(1)
         update_end = time.perf_counter()
@@ -883,20 +883,19 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
         sps = (global_step - start_step) / (time.time() - start_time)
         recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
         progress.update(global_step, recent, sps)
-        log("charts/learning_rate", optimizer.lr, global_step)
-        log("charts/SPS", sps, global_step)
-        log("perf/rollout_seconds", update_start - rollout_start, global_step)  # env steps, acting, GAE
-        log("perf/update_seconds", update_end - update_start, global_step)
-        for key, value in stats.items():
-            log(f"losses/{key}", value, global_step)
-        if time.time() - scalars[0][3] >= 1.0:  # the oldest waiting scalar is a second old
-            write_scalars()
+        scalars = {"charts/learning_rate": optimizer.lr, "charts/SPS": sps}
+        scalars["perf/rollout_seconds"] = update_start - rollout_start  # env steps, acting, episode stats, GAE
+        scalars["perf/update_seconds"] = update_end - update_start
+        log(global_step, scalars | {f"losses/{key}": value for key, value in stats.items()})
+        oldest_wall = events[0][1]
+        if time.time() - oldest_wall >= 1.0:
+            write_events()
         if args.save_every and iteration % args.save_every == 0:
             checkpoint()
         if interrupted:
             break
 
-    write_scalars()
+    write_events()
     wall = time.time() - start_time
     r_window = float(np.mean(recent_returns)) if recent_returns else float("nan")
     progress.update(global_step, r_window, (global_step - start_step) / wall, force=True)

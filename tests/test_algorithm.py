@@ -263,3 +263,24 @@ def test_actor_as_function_matches_the_module(mod, activation):
     optimizer.step()
     after = actor(obs)
     assert not torch.equal(after, before) and torch.equal(after, agent.actor(obs))
+    # a layer it has no plain function for is called as a module
+    net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 8), torch.nn.LayerNorm(8), torch.nn.Tanh())
+    assert torch.equal(mod.as_function(net)(obs), net(obs))
+
+
+def test_rollout_noise_drawn_at_once_equals_a_draw_per_step():
+    """The discrete rollout draws the Gumbel noise of all its steps in one exponential_ call, said to give the
+    same numbers and leave the generator in the same state as one call per step (what the committed results
+    were produced with): on CPU, at the sizes the scripts use and larger, with one thread and with two."""
+    threads = torch.get_num_threads()
+    try:
+        for num_threads, shape in [(1, (64, 8, 2)), (1, (2048, 16, 18)), (2, (2048, 16, 18))]:
+            torch.set_num_threads(num_threads)
+            torch.manual_seed(0)
+            per_step = torch.stack([torch.empty(shape[1:]).exponential_() for _ in range(shape[0])])
+            state = torch.get_rng_state()
+            torch.manual_seed(0)
+            at_once = torch.empty(shape).exponential_()
+            assert torch.equal(at_once, per_step) and torch.equal(torch.get_rng_state(), state), shape
+    finally:
+        torch.set_num_threads(threads)
