@@ -883,10 +883,13 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
         sps = (global_step - start_step) / (time.time() - start_time)
         recent = float(np.mean(recent_returns)) if recent_returns else float("nan")
         progress.update(global_step, recent, sps)
-        scalars = {"charts/learning_rate": optimizer.lr, "charts/SPS": sps}
-        scalars["perf/rollout_seconds"] = update_start - rollout_start  # env steps, acting, episode stats, GAE
-        scalars["perf/update_seconds"] = update_end - update_start
-        log(global_step, scalars | {f"losses/{key}": value for key, value in stats.items()})
+        log(global_step, {
+            "charts/learning_rate": optimizer.lr,
+            "charts/SPS": sps,
+            "perf/rollout_seconds": update_start - rollout_start,  # env steps, acting, episode stats, GAE
+            "perf/update_seconds": update_end - update_start,
+            **{f"losses/{key}": value for key, value in stats.items()},
+        })  # fmt: skip
         oldest_wall = events[0][1]
         if time.time() - oldest_wall >= 1.0:
             write_events()
