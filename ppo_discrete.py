@@ -298,17 +298,26 @@ def mlp(sizes: list[int], activation: type[nn.Module], out_gain: float) -> nn.Se
     return nn.Sequential(*layers)
 
 
-def as_function(net: nn.Sequential) -> Callable[[torch.Tensor], torch.Tensor]:
-    """`net` as a plain function: the same ops in the same order, so the same results (a test checks), for the
-    rollout's per-step calls on a few rows. There nn.Module's call machinery (hook checks and parameter lookups
-    in every layer) costs as much as the arithmetic: acting takes a fifth less time. It holds the parameters
-    themselves, which the optimizer updates in place, so it stays current."""
-    activations = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu}  # any other layer is called as the module it is
-    layers = [(m.weight, m.bias) if isinstance(m, nn.Linear) else activations.get(type(m), m) for m in net]
+def as_numpy(net: nn.Sequential) -> Callable[[np.ndarray], np.ndarray]:
+    """`net` as a numpy function, for the rollout's per-step acting on a few rows. There a torch op costs about
+    3 µs of dispatch, far more than its arithmetic, and a numpy op about 0.5 µs: acting takes a third of the
+    time. numpy's BLAS and tanh round differently from torch's (logits differ by ~1e-6), which changes a
+    sampled action only if two noisy logits tie to within that, and the log-probabilities the loss uses are
+    torch's own, computed after the rollout. The arrays are views of the parameters on CPU and copies on
+    other devices: build it anew after each update."""
+    activations = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
+    layers = []
+    for m in net:
+        if isinstance(m, nn.Linear):
+            layers.append((m.weight.detach().cpu().numpy().T, m.bias.detach().cpu().numpy()))
+        elif type(m) in activations:
+            layers.append(activations[type(m)])
+        else:
+            raise TypeError(f"as_numpy has no numpy version of {type(m).__name__}: add one to its table")
 
-    def forward(x: torch.Tensor) -> torch.Tensor:
+    def forward(x: np.ndarray) -> np.ndarray:
         for layer in layers:
-            x = nn.functional.linear(x, *layer) if isinstance(layer, tuple) else layer(x)
+            x = x @ layer[0] + layer[1] if isinstance(layer, tuple) else layer(x)
         return x
 
     return forward
@@ -429,24 +438,24 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     terminations = np.zeros((num_steps, num_envs), dtype=bool)
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
-    with torch.inference_mode():
-        # Acting is the rollout's only per-step network call, on a few rows: the actor as a plain function, and
-        # the sampling noise of all T steps drawn at once. On CPU those are the same numbers, in the same order,
-        # as T draws of one step each, since exponential_ fills a tensor in sequence (a test checks).
-        actor = as_function(agent.actor)
-        gumbel = -torch.empty(num_steps, num_envs, envs.single_action_space.n, device=device).exponential_().log()
-        for t in range(num_steps):
-            if obs_rms is not None:
-                obs_rms.update(next_obs)
-            obs[t] = normalized(next_obs, obs_rms)
-            logits = actor(torch.from_numpy(obs[t]).to(device))
-            # Gumbel-max trick: argmax(logits + g), g = -log(e) with e ~ Exponential(1), is a sample from
-            # softmax(logits), in a third of torch.multinomial's time; a Categorical object costs more than the net.
-            actions[t] = (logits + gumbel[t]).argmax(-1).cpu().numpy()
-            valid[t] = ~autoreset
-            next_obs, reward, terminated, truncated, _ = envs.step(actions[t])
-            rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
-            autoreset = terminated | truncated
+    # Acting is the rollout's only per-step network call, on a few rows: a numpy copy of the actor, and the
+    # sampling noise of all T steps drawn at once, by torch's generator (which --seed sets and checkpoints
+    # keep). On CPU those are the same numbers as T draws of one step each: exponential_ fills a tensor in
+    # sequence (a test checks).
+    actor = as_numpy(agent.actor)
+    noise = torch.empty(num_steps, num_envs, envs.single_action_space.n, device=device).exponential_()
+    gumbel = (-noise.log()).cpu().numpy()
+    for t in range(num_steps):
+        if obs_rms is not None:
+            obs_rms.update(next_obs)
+        obs[t] = normalized(next_obs, obs_rms)
+        # Gumbel-max trick: argmax(logits + g), g = -log(e) with e ~ Exponential(1), is a sample from
+        # softmax(logits), in a third of torch.multinomial's time; a Categorical object costs more than the net.
+        actions[t] = (actor(obs[t]) + gumbel[t]).argmax(-1)
+        valid[t] = ~autoreset
+        next_obs, reward, terminated, truncated, _ = envs.step(actions[t])
+        rewards[t], terminations[t], truncations[t] = reward, terminated, truncated
+        autoreset = terminated | truncated
     obs[num_steps] = normalized(next_obs, obs_rms)
     arrays = {"obs": obs, "actions": actions, "rewards": rewards, "terminations": terminations,
               "truncations": truncations, "valid": valid}  # fmt: skip

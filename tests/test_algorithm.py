@@ -244,11 +244,11 @@ def test_adam_matches_torch_optim_bit_for_bit(mod):
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
-def test_actor_as_function_matches_the_module(mod, activation):
-    """The rollout acts through `as_function(agent.actor)`: the same numbers as the module, to the last bit, on
-    the few rows it sees per step and on a batch, before and after the optimizer has moved the parameters."""
-    is_cont = mod is SCRIPTS["continuous"]
-    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2, activation=activation)
+def test_continuous_actor_as_function_matches_the_module(activation):
+    """The continuous rollout acts through `as_function(agent.actor)`: the same numbers as the module, to the last
+    bit, on the few rows it sees per step and on a batch, before and after the optimizer has moved the parameters."""
+    mod = SCRIPTS["continuous"]
+    args = make_args(mod, "Pendulum-v1", num_envs=2, activation=activation)
     args.hidden_sizes = (64, 32, 16)
     envs = mod.make_envs(args)
     agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
@@ -266,6 +266,67 @@ def test_actor_as_function_matches_the_module(mod, activation):
     # a layer it has no plain function for is called as a module
     net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 8), torch.nn.LayerNorm(8), torch.nn.Tanh())
     assert torch.equal(mod.as_function(net)(obs), net(obs))
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_discrete_actor_as_numpy_matches_the_module(activation):
+    """The discrete rollout acts through `as_numpy(agent.actor)`: the module's numbers up to float32 rounding, on
+    the few rows it sees per step and on a batch, and on CPU still so after the optimizer has moved the
+    parameters (its arrays are views). A layer it has no numpy version for is refused by name."""
+    mod = SCRIPTS["discrete"]
+    args = make_args(mod, "CartPole-v1", num_envs=2, activation=activation)
+    args.hidden_sizes = (64, 32, 16)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    actor = mod.as_numpy(agent.actor)
+    obs = torch.randn(256, agent.actor[0].in_features) * 3
+    with torch.no_grad():
+        for rows in (1, 4, 256):
+            out = actor(obs[:rows].numpy())
+            assert out.dtype == np.float32 and out.shape == (rows, 2)
+            np.testing.assert_allclose(out, agent.actor(obs[:rows]).numpy(), rtol=1e-5, atol=1e-6)
+    optimizer = mod.Adam(agent.parameters(), lr=0.1, eps=1e-5)
+    before = actor(obs.numpy()).copy()
+    (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
+    optimizer.step()
+    after = actor(obs.numpy())
+    assert np.abs(after - before).max() > 1e-2
+    with torch.no_grad():
+        np.testing.assert_allclose(after, agent.actor(obs).numpy(), rtol=1e-5, atol=1e-6)
+    net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 8), torch.nn.LayerNorm(8), torch.nn.Tanh())
+    with pytest.raises(TypeError, match="LayerNorm"):
+        mod.as_numpy(net)
+
+
+def test_discrete_rollout_samples_the_torch_policy():
+    """Each action of a discrete rollout is argmax(logits + Gumbel noise) with torch's logits of the stored
+    observation and the noise drawn from torch's generator at the rollout's start: numpy's rounding may decide
+    only near-ties. And the actions follow softmax(logits): with the last layer set to fixed logits (0, 1),
+    action 1 comes e / (1 + e) = 73.1% of the time."""
+    mod = SCRIPTS["discrete"]
+    args = make_args(mod, "CartPole-v1", num_envs=4)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
+    with torch.no_grad():  # a policy far from uniform, so that wrong noise would show in the actions
+        agent.actor[-1].weight.mul_(300.0)
+    torch.manual_seed(3)
+    rollout = rollout_for(mod, args, agent, num_steps=500)
+    torch.manual_seed(3)
+    gumbel = -torch.empty(500, 4, 2).exponential_().log()
+    with torch.no_grad():
+        noisy = agent.actor(rollout["obs"]) + gumbel
+    expected = noisy.argmax(-1)
+    near_tie = (noisy[..., 0] - noisy[..., 1]).abs() < 1e-4
+    assert near_tie.float().mean() < 0.01
+    assert torch.equal(rollout["actions"][~near_tie], expected[~near_tie])
+    assert 0.2 < rollout["actions"].float().mean() < 0.8  # both actions were sampled often: the check had teeth
+    with torch.no_grad():
+        agent.actor[-1].weight.zero_()
+        agent.actor[-1].bias.copy_(torch.tensor([0.0, 1.0]))
+    frequency = rollout_for(mod, args, agent, num_steps=2500)["actions"].float().mean().item()
+    assert abs(frequency - np.e / (1 + np.e)) < 0.015  # 3 standard errors of 10,000 draws: 0.0133
 
 
 def test_rollout_noise_drawn_at_once_equals_a_draw_per_step():
