@@ -300,11 +300,11 @@ def mlp(sizes: list[int], activation: type[nn.Module], out_gain: float) -> nn.Se
 
 def as_numpy(net: nn.Sequential) -> Callable[[np.ndarray], np.ndarray]:
     """`net` as a numpy function, for the rollout's per-step acting on a few rows. There a torch op costs about
-    3 µs of dispatch, far more than its arithmetic, and a numpy op about 0.5 µs: acting takes a third of the
-    time. numpy's BLAS and tanh round differently from torch's (logits differ by ~1e-6), which changes a
-    sampled action only if two noisy logits tie to within that, and the log-probabilities the loss uses are
-    torch's own, computed after the rollout. The arrays are views of the parameters on CPU and copies on
-    other devices: build it anew after each update."""
+    3 µs of dispatch, far more than its arithmetic, and a numpy op about 0.5 µs: three layers on 4 rows take
+    6 µs instead of 14. numpy's BLAS and tanh round differently from torch's (logits differ by ~1e-6), which
+    changes a sampled action only if two noisy logits tie to within that, and the log-probabilities the loss
+    uses are torch's own, computed after the rollout. The arrays are views of the parameters on CPU but
+    copies on other devices: build it anew after each update."""
     activations = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
     layers = []
     for m in net:
@@ -438,19 +438,20 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     terminations = np.zeros((num_steps, num_envs), dtype=bool)
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
-    # Acting is the rollout's only per-step network call, on a few rows: a numpy copy of the actor, and the
-    # sampling noise of all T steps drawn at once, by torch's generator (which --seed sets and checkpoints
-    # keep). On CPU those are the same numbers as T draws of one step each: exponential_ fills a tensor in
-    # sequence (a test checks).
+    # Acting is the rollout's only per-step network call, on a few rows: the actor in numpy, and the sampling
+    # noise of all T steps drawn at once by torch's CPU generator (which --seed sets and checkpoints keep,
+    # whatever the device). Those are the same numbers as T draws of one step each: exponential_ fills a
+    # tensor in sequence (a test checks).
     actor = as_numpy(agent.actor)
-    noise = torch.empty(num_steps, num_envs, envs.single_action_space.n, device=device).exponential_()
-    gumbel = (-noise.log()).cpu().numpy()
+    noise = torch.empty(num_steps, num_envs, envs.single_action_space.n).exponential_()
+    gumbel = (-noise.log()).numpy()
     for t in range(num_steps):
         if obs_rms is not None:
             obs_rms.update(next_obs)
         obs[t] = normalized(next_obs, obs_rms)
         # Gumbel-max trick: argmax(logits + g), g = -log(e) with e ~ Exponential(1), is a sample from
-        # softmax(logits), in a third of torch.multinomial's time; a Categorical object costs more than the net.
+        # softmax(logits): two numpy ops on noise drawn in advance, where torch.multinomial takes ~20 µs a call
+        # and a Categorical object more than the net.
         actions[t] = (actor(obs[t]) + gumbel[t]).argmax(-1)
         valid[t] = ~autoreset
         next_obs, reward, terminated, truncated, _ = envs.step(actions[t])

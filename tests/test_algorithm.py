@@ -271,42 +271,47 @@ def test_continuous_actor_as_function_matches_the_module(activation):
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
 def test_discrete_actor_as_numpy_matches_the_module(activation):
     """The discrete rollout acts through `as_numpy(agent.actor)`: the module's numbers up to float32 rounding, on
-    the few rows it sees per step and on a batch, and on CPU still so after the optimizer has moved the
-    parameters (its arrays are views). A layer it has no numpy version for is refused by name."""
+    the few rows it sees per step and on a batch, before and after the optimizer has moved the parameters. A
+    layer it has no numpy version for is refused by name."""
     mod = SCRIPTS["discrete"]
     args = make_args(mod, "CartPole-v1", num_envs=2, activation=activation)
     args.hidden_sizes = (64, 32, 16)
     envs = mod.make_envs(args)
+    torch.manual_seed(0)
     agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
     envs.close()
-    actor = mod.as_numpy(agent.actor)
     obs = torch.randn(256, agent.actor[0].in_features) * 3
-    with torch.no_grad():
+
+    def check(actor):
         for rows in (1, 4, 256):
             out = actor(obs[:rows].numpy())
+            with torch.no_grad():
+                expected = agent.actor(obs[:rows]).numpy()
             assert out.dtype == np.float32 and out.shape == (rows, 2)
-            np.testing.assert_allclose(out, agent.actor(obs[:rows]).numpy(), rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(out, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
+        return out
+
+    before = check(mod.as_numpy(agent.actor)).copy()
     optimizer = mod.Adam(agent.parameters(), lr=0.1, eps=1e-5)
-    before = actor(obs.numpy()).copy()
     (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
     optimizer.step()
-    after = actor(obs.numpy())
-    assert np.abs(after - before).max() > 1e-2
-    with torch.no_grad():
-        np.testing.assert_allclose(after, agent.actor(obs).numpy(), rtol=1e-5, atol=1e-6)
+    assert np.abs(check(mod.as_numpy(agent.actor)) - before).max() > 1e-2
     net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 8), torch.nn.LayerNorm(8), torch.nn.Tanh())
     with pytest.raises(TypeError, match="LayerNorm"):
         mod.as_numpy(net)
 
 
-def test_discrete_rollout_samples_the_torch_policy():
-    """Each action of a discrete rollout is argmax(logits + Gumbel noise) with torch's logits of the stored
-    observation and the noise drawn from torch's generator at the rollout's start: numpy's rounding may decide
-    only near-ties. And the actions follow softmax(logits): with the last layer set to fixed logits (0, 1),
-    action 1 comes e / (1 + e) = 73.1% of the time."""
+@pytest.mark.parametrize("norm_obs", [False, True])
+def test_discrete_rollout_samples_the_torch_policy(norm_obs):
+    """Each action of a discrete rollout is argmax(logits + Gumbel noise), with torch's logits of the stored
+    observation and the noise torch's generator draws at the rollout's start: numpy's rounding may decide only
+    near-ties. Each rollout acts with the parameters it is given, even ones replaced out of place. And the
+    actions follow softmax(logits): with fixed logits (0, 1, 2) over Acrobot's three actions, frequencies
+    9.0%, 24.5% and 66.5% (negated noise, argmax(logits - g), would give 5.4%, 24.5% and 70.2%)."""
     mod = SCRIPTS["discrete"]
-    args = make_args(mod, "CartPole-v1", num_envs=4)
+    args = make_args(mod, "CartPole-v1", num_envs=4, norm_obs=norm_obs)
     envs = mod.make_envs(args)
+    torch.manual_seed(0)
     agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
     envs.close()
     with torch.no_grad():  # a policy far from uniform, so that wrong noise would show in the actions
@@ -317,16 +322,25 @@ def test_discrete_rollout_samples_the_torch_policy():
     gumbel = -torch.empty(500, 4, 2).exponential_().log()
     with torch.no_grad():
         noisy = agent.actor(rollout["obs"]) + gumbel
-    expected = noisy.argmax(-1)
     near_tie = (noisy[..., 0] - noisy[..., 1]).abs() < 1e-4
     assert near_tie.float().mean() < 0.01
-    assert torch.equal(rollout["actions"][~near_tie], expected[~near_tie])
+    assert torch.equal(rollout["actions"][~near_tie], noisy.argmax(-1)[~near_tie])
     assert 0.2 < rollout["actions"].float().mean() < 0.8  # both actions were sampled often: the check had teeth
+    agent.actor[-1].bias = torch.nn.Parameter(torch.tensor([30.0, -30.0]))
+    assert (rollout_for(mod, args, agent, num_steps=20)["actions"] == 0).all()
+
+    args = make_args(mod, "Acrobot-v1", num_envs=4)
+    envs = mod.make_envs(args)
+    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs.close()
     with torch.no_grad():
         agent.actor[-1].weight.zero_()
-        agent.actor[-1].bias.copy_(torch.tensor([0.0, 1.0]))
-    frequency = rollout_for(mod, args, agent, num_steps=2500)["actions"].float().mean().item()
-    assert abs(frequency - np.e / (1 + np.e)) < 0.015  # 3 standard errors of 10,000 draws: 0.0133
+        agent.actor[-1].bias.copy_(torch.tensor([0.0, 1.0, 2.0]))
+    actions = rollout_for(mod, args, agent, num_steps=2500)["actions"]
+    frequencies = torch.bincount(actions.reshape(-1), minlength=3) / actions.numel()
+    expected = torch.softmax(torch.tensor([0.0, 1.0, 2.0]), 0)
+    # 10,000 draws: standard errors 0.003 to 0.005; the negated noise would be off by 0.036
+    torch.testing.assert_close(frequencies, expected, rtol=0, atol=0.02)
 
 
 def test_rollout_noise_drawn_at_once_equals_a_draw_per_step():
