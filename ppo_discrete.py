@@ -301,10 +301,11 @@ def mlp(sizes: list[int], activation: type[nn.Module], out_gain: float) -> nn.Se
 def as_numpy(net: nn.Sequential) -> Callable[[np.ndarray], np.ndarray]:
     """`net` as a numpy function, for the rollout's per-step acting on a few rows. There a torch op costs about
     3 µs of dispatch, far more than its arithmetic, and a numpy op about 0.5 µs: three layers on 4 rows take
-    6 µs instead of 14. numpy's BLAS and tanh round differently from torch's (logits differ by ~1e-6), which
-    changes a sampled action only if two noisy logits tie to within that, and the log-probabilities the loss
-    uses are torch's own, computed after the rollout. The arrays are views of the parameters on CPU but
-    copies on other devices: build it anew after each update."""
+    6 µs instead of 14 (from a few hundred rows on, torch's kernels win: 256 rows of 64 units take 80 µs
+    against 61 through the module). numpy's BLAS and tanh round differently from torch's (logits differ by
+    ~1e-6), which changes a sampled action only if two noisy logits tie to within that, and the
+    log-probabilities the loss uses are torch's own, computed after the rollout. The arrays are views of the
+    parameters on CPU but copies on other devices: build it anew after each update."""
     activations = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
     layers = []
     for m in net:
