@@ -472,7 +472,7 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
         # Acting is the rollout's only per-step network call, on a few rows: the actor as a plain function, and
         # the std computed once. The noise is drawn per step: unlike the discrete script's exponential noise, a
         # bulk torch.randn would give other numbers (CPU normal sampling fills a tensor in blocks). Torch here
-        # rather than the discrete script's numpy copy of the actor: numpy rounds differently, which there
+        # rather than the discrete script's numpy version of the actor: numpy rounds differently, which there
         # changes an action only at a near-tie of the argmax but here moves every action in its last bits, and
         # so every trajectory after it, away from the results in benchmark/ (to switch, rerun those).
         actor, std = as_function(agent.actor), agent.actor_logstd.exp()
