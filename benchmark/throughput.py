@@ -75,7 +75,7 @@ def floors(mod, args, repeats: int) -> dict:
 
     torch.set_num_threads(args.threads)
     device = torch.device("cpu")
-    envs = mod.make_envs(args)
+    envs = mod.make_envs(args.env, args.num_envs, args.vectorization)
     batch = args.num_envs * args.num_steps
     actions = [envs.action_space.sample() for _ in range(args.num_steps)]
     envs.reset(seed=args.seed)
@@ -86,7 +86,11 @@ def floors(mod, args, repeats: int) -> dict:
             envs.step(a)
         return batch, time.perf_counter() - start
 
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    obs_dim, space = envs.single_observation_space.shape[0], envs.single_action_space
+    if hasattr(mod, "RewardScaler"):  # the continuous script
+        agent = mod.Agent(obs_dim, space.shape[0], args.hidden_sizes, args.activation, args.init_log_std)
+    else:
+        agent = mod.Agent(obs_dim, int(space.n), args.hidden_sizes, args.activation)
     extra = (None,) if hasattr(mod, "RewardScaler") else ()
     obs_rms = mod.RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None
     state = {"obs": envs.reset(seed=args.seed)[0], "autoreset": np.zeros(args.num_envs, dtype=bool)}
@@ -104,12 +108,16 @@ def floors(mod, args, repeats: int) -> dict:
     adv, ret = mod.compute_gae(r["rewards"], r["values"], r["next_values"], r["terminations"], r["truncations"],
                                args.gamma, args.gae_lambda)  # fmt: skip
     fixed = mod.flatten_valid(r, adv, ret)
-    optimizer = mod.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = torch.optim.Adam(agent.parameters(), args.learning_rate, eps=1e-5, fused=True)  # what train builds
     generator = torch.Generator().manual_seed(0)
 
     def update_floor():
         start = time.perf_counter()
-        mod.ppo_update(agent, optimizer, fixed, args, generator)
+        mod.ppo_update(
+            agent, optimizer, fixed, generator, epochs=args.update_epochs, num_minibatches=args.num_minibatches,
+            clip_coef=args.clip_coef, ent_coef=args.ent_coef, vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
+            norm_adv=args.norm_adv, clip_vloss=args.clip_vloss, target_kl=args.target_kl,
+        )  # fmt: skip
         return batch, time.perf_counter() - start
 
     out = {"env_floor_sps": median_rate(env_floor, repeats), "rollout_floor_sps": rollout_sps,

@@ -44,6 +44,8 @@ class StepIndexEnv(gym.Env):
 
 gym.register("StepIndex-v0", entry_point=StepIndexEnv, kwargs={"length": 5})
 gym.register("StepIndexCont-v0", entry_point=StepIndexEnv, kwargs={"length": 5, "continuous": True})
+gym.register("StepIndexOne-v0", entry_point=StepIndexEnv, kwargs={"length": 1})
+gym.register("StepIndexContOne-v0", entry_point=StepIndexEnv, kwargs={"length": 1, "continuous": True})
 gym.register("ForeverTen-v0", entry_point=StepIndexEnv, kwargs={"terminate": False}, max_episode_steps=10)
 gym.register(
     "ForeverTenCont-v0", entry_point=StepIndexEnv, kwargs={"terminate": False, "continuous": True}, max_episode_steps=10
@@ -79,3 +81,31 @@ class NaNRewardEnv(StepIndexEnv):
 
 gym.register("NaNReward-v0", entry_point=NaNRewardEnv, kwargs={"length": 50})
 gym.register("NaNRewardCont-v0", entry_point=NaNRewardEnv, kwargs={"length": 50, "continuous": True})
+
+
+def make_envs(mod, args):
+    return mod.make_envs(args.env, args.num_envs, args.vectorization)
+
+
+def make_agent(mod, envs, args):
+    """The agent `train` builds for these args and envs."""
+    obs_dim, space = envs.single_observation_space.shape[0], envs.single_action_space
+    if mod is ppo_continuous:
+        return mod.Agent(obs_dim, space.shape[0], args.hidden_sizes, args.activation, args.init_log_std)
+    return mod.Agent(obs_dim, int(space.n), args.hidden_sizes, args.activation)
+
+
+def make_optimizer(agent, lr: float = 1e-3):
+    """The optimizer `train` builds (on CPU)."""
+    import torch
+
+    return torch.optim.Adam(agent.parameters(), lr, eps=1e-5, fused=True)
+
+
+def update(mod, agent, optimizer, batch, args, generator):
+    """`ppo_update` with the hyperparameters of `args`, as `train` calls it."""
+    return mod.ppo_update(
+        agent, optimizer, batch, generator, epochs=args.update_epochs, num_minibatches=args.num_minibatches,
+        clip_coef=args.clip_coef, ent_coef=args.ent_coef, vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
+        norm_adv=args.norm_adv, clip_vloss=args.clip_vloss, target_kl=args.target_kl,
+    )  # fmt: skip

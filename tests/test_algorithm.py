@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import SCRIPTS
+from conftest import SCRIPTS, make_agent, make_envs, make_optimizer, update
 
 
 def slow_gae(rewards, values, next_values, terminations, truncations, gamma, lam):
@@ -59,7 +59,7 @@ def make_args(mod, env_id, **kw):
 
 
 def rollout_for(mod, args, agent, num_steps):
-    envs = mod.make_envs(args)
+    envs = make_envs(mod, args)
     next_obs, _ = envs.reset(seed=args.seed)
     autoreset = np.zeros(args.num_envs, dtype=bool)
     extra = [mod.RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None]
@@ -80,8 +80,8 @@ def test_truncated_episode_bootstraps_from_final_observation(mod):
     args.norm_obs = True  # normalized inputs change nothing for a constant critic...
     if hasattr(args, "norm_reward"):
         args.norm_reward = False  # ...but scaled rewards would change the targets
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     with torch.no_grad():
         agent.critic[-1].weight.zero_()
@@ -106,8 +106,8 @@ def test_autoreset_rows_are_not_training_data(mod):
     that holds observation 5 is the ignored autoreset step; none may reach the batch."""
     env_id = "StepIndexCont-v0" if mod is SCRIPTS["continuous"] else "StepIndex-v0"
     args = make_args(mod, env_id, num_envs=2, norm_obs=False)  # the batch must show the raw step index
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=23)
     ends = (rollout["terminations"] | rollout["truncations"]).numpy()
@@ -126,15 +126,15 @@ def test_ratio_is_one_on_first_minibatch(mod):
     args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4)
     if is_cont:
         args.init_log_std = 1.0
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=64)
     batch = mod.flatten_valid(rollout, torch.zeros(64, 4), torch.zeros(64, 4))
     if is_cont:
         assert (batch["actions"].abs() > 1).float().mean() > 0.3
     mb = torch.randperm(batch["obs"].shape[0])[:64]
-    newlogprob, _, _ = agent.evaluate(batch["obs"][mb], batch["actions"][mb])
+    newlogprob, _, _ = agent.evaluate_actions(batch["obs"][mb], batch["actions"][mb])
     ratio = (newlogprob - batch["logprobs"][mb]).exp()
     torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-6)
 
@@ -144,17 +144,17 @@ def test_target_kl_stops_after_one_gradient_step(mod):
     and the whole update (all epochs) stops."""
     is_cont = mod is SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, target_kl=1e-9)
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=64)
     advantages = torch.randn(64, 4)
     batch = mod.flatten_valid(rollout, advantages, advantages)
-    optimizer = mod.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
-    stats = mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+    optimizer = make_optimizer(agent)
+    stats = update(mod, agent, optimizer, batch, args, torch.Generator().manual_seed(0))
     assert stats["grad_steps"] == 1
     args.target_kl = None
-    stats = mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+    stats = update(mod, agent, optimizer, batch, args, torch.Generator().manual_seed(0))
     assert stats["grad_steps"] == args.update_epochs * args.num_minibatches
 
 
@@ -162,8 +162,8 @@ def test_rollout_tensors_are_float32(mod):
     """PITFALLS 11: float64 numpy rewards and observations are cast once, to float32, for every device."""
     is_cont = mod is SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2)
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=8)
     for key in ("obs", "logprobs", "values", "next_values", "rewards"):
@@ -176,71 +176,60 @@ def test_overflowing_loss_term_stops_before_the_step(mod):
     any parameter moves."""
     is_cont = mod is SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, vf_coef=0.0)
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=64)
     batch = mod.flatten_valid(rollout, torch.randn(64, 4), torch.full((64, 4), 3e19))
     before = [p.detach().clone() for p in agent.parameters()]
-    optimizer = mod.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
+    optimizer = make_optimizer(agent)
     with pytest.raises(FloatingPointError, match="non-finite value_loss"):
-        mod.ppo_update(agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+        update(mod, agent, optimizer, batch, args, torch.Generator().manual_seed(0))
     assert all(torch.equal(b, p) for b, p in zip(before, agent.parameters(), strict=True))
 
 
-def test_adam_matches_torch_optim_bit_for_bit(mod):
-    """The script's Adam and clipping against torch.optim.Adam(fused=True) and nn.utils.clip_grad_norm_, which
-    it replaces for speed: 60 steps with a changing learning rate, clipping on most and off on some, identical
-    to the last bit in the parameters, the moments and the returned norms; and a state_dict round trip into a
-    fresh optimizer carries on identically."""
+def test_optimizer_state_round_trip_carries_on_bit_for_bit(mod, tmp_path):
+    """What --resume does with the optimizer: the fused Adam and gradient clipping `train` uses, its state_dict
+    saved with torch.save and loaded with weights_only=True into a fresh optimizer over a copy of the agent,
+    go on exactly as the original: 60 steps with a changing learning rate, clipping on most of them."""
     is_cont = mod is SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2)
-    envs = mod.make_envs(args)
-    space = envs.single_observation_space, envs.single_action_space
+    envs = make_envs(mod, args)
+    torch.manual_seed(0)
+    agents = [make_agent(mod, envs, args), None]
     envs.close()
-    agents = []
-    for _ in range(3):
-        torch.manual_seed(0)
-        agents.append(mod.Agent(*space, args))
-    theirs = torch.optim.Adam(agents[0].parameters(), lr=1e-3, eps=1e-5, fused=True)
-    ours = mod.Adam(agents[1].parameters(), lr=1e-3, eps=1e-5)
-    resumed = None
-    obs = torch.randn(256, space[0].shape[0])
-    actions = torch.randn(256, space[1].shape[0]) if is_cont else torch.randint(0, int(space[1].n), (256,))
+    optimizers = [make_optimizer(agents[0]), None]
+    obs = torch.randn(256, agents[0].critic[0].in_features)
+    actions = torch.randn(256, agents[0].actor[-1].out_features) if is_cont else torch.randint(0, 2, (256,))
     clipped = 0
     for step in range(60):
-        if step == 30:  # the third agent takes over from the second's saved state
-            agents[2].load_state_dict(agents[1].state_dict())
-            resumed = mod.Adam(agents[2].parameters(), lr=1e-3, eps=1e-5)
-            resumed.load_state_dict(ours.state_dict())
-        lr = 1e-3 * (1 - step / 60)
-        theirs.param_groups[0]["lr"] = ours.lr = lr
-        if resumed is not None:
-            resumed.lr = lr
+        if step == 30:  # the copy takes over from what a checkpoint holds
+            torch.save({"agent": agents[0].state_dict(), "optimizer": optimizers[0].state_dict()}, tmp_path / "c.pt")
+            saved = torch.load(tmp_path / "c.pt", weights_only=True)
+            envs = make_envs(mod, args)
+            agents[1] = make_agent(mod, envs, args)
+            envs.close()
+            agents[1].load_state_dict(saved["agent"])
+            optimizers[1] = make_optimizer(agents[1])
+            optimizers[1].load_state_dict(saved["optimizer"])
         max_norm, norms = (1e6 if step % 3 == 0 else 0.5), []
-        for agent, opt in zip(agents, (theirs, ours, resumed), strict=True):
+        for agent, opt in zip(agents, optimizers, strict=True):
             if opt is None:
                 continue
-            logp, entropy, value = agent.evaluate(obs[step:], actions[step:])
+            opt.param_groups[0]["lr"] = 1e-3 * (1 - step / 60)
+            logp, entropy, value = agent.evaluate_actions(obs[step:], actions[step:])
             loss = (value - 3.0).pow(2).mean() - logp.mean() * (step % 7) - entropy.mean()
             opt.zero_grad()
             loss.backward()
-            if opt is theirs:
-                norms.append(torch.nn.utils.clip_grad_norm_(list(agent.parameters()), max_norm))
-            else:
-                norms.append(opt.clip_grad_norm(max_norm))
+            norms.append(torch.nn.utils.clip_grad_norm_(list(agent.parameters()), max_norm))
             opt.step()
         assert all(torch.equal(norms[0], n) for n in norms[1:]), step
         clipped += bool(norms[0] > max_norm)
-        for a, b in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
-            assert torch.equal(a, b), step
     assert clipped == 40  # every step but each third
-    for a, b in zip(agents[1].parameters(), agents[2].parameters(), strict=True):
+    for a, b in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
         assert torch.equal(a, b)
-    state = theirs.state_dict()["state"]
-    for i in range(len(ours.params)):
-        assert torch.equal(state[i]["exp_avg"], ours.exp_avg[i])
-        assert torch.equal(state[i]["exp_avg_sq"], ours.exp_avg_sq[i])
+    for a, b in zip(optimizers[0].state.values(), optimizers[1].state.values(), strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
@@ -250,14 +239,14 @@ def test_continuous_actor_as_function_matches_the_module(activation):
     mod = SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1", num_envs=2, activation=activation)
     args.hidden_sizes = (64, 32, 16)
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     actor = mod.as_function(agent.actor)
     obs = torch.randn(256, agent.actor[0].in_features) * 3
     for rows in (1, 4, 256):
         assert torch.equal(actor(obs[:rows]), agent.actor(obs[:rows]))
-    optimizer = mod.Adam(agent.parameters(), lr=0.1, eps=1e-5)
+    optimizer = make_optimizer(agent, lr=0.1)
     before = actor(obs).detach().clone()
     (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
     optimizer.step()
@@ -276,9 +265,9 @@ def test_discrete_actor_as_numpy_matches_the_module(activation):
     mod = SCRIPTS["discrete"]
     args = make_args(mod, "CartPole-v1", num_envs=2, activation=activation)
     args.hidden_sizes = (64, 32, 16)
-    envs = mod.make_envs(args)
+    envs = make_envs(mod, args)
     torch.manual_seed(0)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     obs = torch.randn(256, agent.actor[0].in_features) * 3
 
@@ -292,7 +281,7 @@ def test_discrete_actor_as_numpy_matches_the_module(activation):
         return out
 
     before = check(mod.as_numpy(agent.actor)).copy()
-    optimizer = mod.Adam(agent.parameters(), lr=0.1, eps=1e-5)
+    optimizer = make_optimizer(agent, lr=0.1)
     (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
     optimizer.step()
     assert np.abs(check(mod.as_numpy(agent.actor)) - before).max() > 1e-2
@@ -310,9 +299,9 @@ def test_discrete_rollout_samples_the_torch_policy(norm_obs):
     9.0%, 24.5% and 66.5% (negated noise, argmax(logits - g), would give 5.4%, 24.5% and 70.2%)."""
     mod = SCRIPTS["discrete"]
     args = make_args(mod, "CartPole-v1", num_envs=4, norm_obs=norm_obs)
-    envs = mod.make_envs(args)
+    envs = make_envs(mod, args)
     torch.manual_seed(0)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     with torch.no_grad():  # a policy far from uniform, so that wrong noise would show in the actions
         agent.actor[-1].weight.mul_(300.0)
@@ -330,8 +319,8 @@ def test_discrete_rollout_samples_the_torch_policy(norm_obs):
     assert (rollout_for(mod, args, agent, num_steps=20)["actions"] == 0).all()
 
     args = make_args(mod, "Acrobot-v1", num_envs=4)
-    envs = mod.make_envs(args)
-    agent = mod.Agent(envs.single_observation_space, envs.single_action_space, args)
+    envs = make_envs(mod, args)
+    agent = make_agent(mod, envs, args)
     envs.close()
     with torch.no_grad():
         agent.actor[-1].weight.zero_()
@@ -359,3 +348,52 @@ def test_rollout_noise_drawn_at_once_equals_a_draw_per_step():
             assert torch.equal(at_once, per_step) and torch.equal(torch.get_rng_state(), state), shape
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        # The one-row minibatch from the issue: 8 rows, 4 minibatches; once a reset row is dropped, 7 rows split
+        # into 2, 2, 2, 1, and the one row's advantage has no std.
+        ["--env", "CartPole-v1", "--num-envs", "2", "--num-steps", "4", "--num-minibatches", "4"],
+        # More minibatches than rows: without advantage normalization a minibatch may be a single sample, and
+        # after dropping reset rows (episodes of 5 steps) some minibatches are empty.
+        ["--env", "StepIndex-v0", "--num-envs", "1", "--num-steps", "2", "--num-minibatches", "2", "--no-norm-adv"],
+        # A whole rollout of reset rows: one env, one step, episodes of one step: every other batch is empty.
+        ["--env", "StepIndexOne-v0", "--num-envs", "1", "--num-steps", "1", "--num-minibatches", "1",
+         "--no-norm-adv"],
+    ],
+)  # fmt: skip
+def test_tiny_and_empty_minibatches_train(mod, flags, tmp_path):
+    """Every configuration that passes validation trains: a minibatch of one row or of none (reset rows dropped)
+    takes no step on a 0 / 0, and the run ends with finite weights."""
+    if mod is SCRIPTS["continuous"]:
+        flags = [f.replace("CartPole-v1", "Pendulum-v1").replace("StepIndex", "StepIndexCont") for f in flags]
+    args = tyro_args(mod, [*flags, "--total-timesteps", "800", "--update-epochs", "2", "--log-dir", str(tmp_path),
+                           "--eval-episodes", "0"])  # fmt: skip
+    result = mod.train(args)
+    assert result["global_step"] == 800 and result["episodes"] > 0
+    assert all(torch.isfinite(p).all() for p in result["agent"].parameters())
+
+
+def tyro_args(mod, flags):
+    import tyro
+
+    return tyro.cli(mod.Args, args=flags)
+
+
+def test_rollout_refuses_a_same_step_autoreset_vector_env(mod):
+    """collect_rollout is written for NEXT_STEP autoreset: a vector env in SAME_STEP mode would give it the next
+    episode's first observation as the final one, silently; it is refused in one line instead."""
+    import gymnasium as gym
+
+    env_id = "Pendulum-v1" if mod is SCRIPTS["continuous"] else "CartPole-v1"
+    envs = gym.make_vec(env_id, 2, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})  # fmt: skip
+    args = make_args(mod, env_id, num_envs=2)
+    agent = make_agent(mod, envs, args)
+    obs, _ = envs.reset(seed=0)
+    extra = (None,) if mod is SCRIPTS["continuous"] else ()
+    with pytest.raises(ValueError, match="NEXT_STEP"):
+        mod.collect_rollout(envs, agent, obs, np.zeros(2, dtype=bool), 4, torch.device("cpu"), None, *extra)
+    envs.close()

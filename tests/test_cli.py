@@ -66,7 +66,6 @@ BAD_INPUTS = [
     ("continuous", ["--num-steps", "0"], "--num-steps"),
     ("discrete", ["--num-envs", "-1"], "--num-envs"),
     ("continuous", ["--learning-rate", "0"], "--learning-rate"),
-    ("discrete", ["--num-envs", "1", "--num-steps", "4", "--num-minibatches", "4"], "minibatch of 1"),
     ("continuous", ["--save-every", "-1"], "--save-every"),
     ("discrete", ["--total-timesteps", "100"], "--total-timesteps"),
     ("discrete", ["--env", "Blackjack-v1"], "flat Box"),  # a Tuple observation space
@@ -156,16 +155,16 @@ state = torch.load({path!r}, weights_only=True)
 args = m.Args(**{{k: tuple(v) if isinstance(v, list) else v for k, v in state["args"].items()}})
 import gymnasium as gym
 env = gym.make(args.env)
-agent = m.Agent(env.observation_space, env.action_space, args)
+action_dim = env.action_space.n if hasattr(env.action_space, "n") else env.action_space.shape[0]
+agent = m.Agent(env.observation_space.shape[0], int(action_dim), args.hidden_sizes, args.activation)
 agent.load_state_dict(state["agent"])
 obs = torch.tensor({obs!r})
 if state.get("obs_rms") is not None:
-    rms = m.RunningMeanStd()
-    rms.load_state_dict(state["obs_rms"])
+    rms = m.load_rms(m.RunningMeanStd(), state["obs_rms"])
     before = (rms.mean.tolist(), rms.var.tolist(), rms.count)
     m.evaluate(agent, args.env, 2, 0, torch.device("cpu"), None, rms)
     assert before == (rms.mean.tolist(), rms.var.tolist(), rms.count), "evaluation changed the statistics"
-    obs = torch.tensor(m.normalized(obs.numpy(), rms), dtype=torch.float32)
+    obs = torch.tensor(rms.normalize(obs.numpy()), dtype=torch.float32)
     print(json.dumps({{"rms": before}}))
 print(json.dumps({{"actions": agent.deterministic(obs).tolist()}}))
 """
@@ -193,7 +192,7 @@ def test_checkpoint_round_trip_in_fresh_process(kind, tmp_path):
     if kind == "continuous":
         rms = result["obs_rms"]
         assert lines[0]["rms"] == [rms.mean.tolist(), rms.var.tolist(), rms.count]
-        obs_t = torch.tensor(mod.normalized(obs_t.numpy(), rms), dtype=torch.float32)
+        obs_t = torch.tensor(rms.normalize(obs_t.numpy()), dtype=torch.float32)
     with torch.no_grad():
         assert lines[-1]["actions"] == agent.deterministic(obs_t).tolist()
     # and the documented evaluation command runs on it
@@ -252,14 +251,17 @@ def test_checkpoint_without_env_state_cannot_be_resumed(tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
-def test_checkpoint_with_torch_optim_state_cannot_be_resumed(kind, tmp_path):
-    """Checkpoints of the versions that used torch.optim.Adam hold its state_dict layout: --resume says so in one
-    line and leaves the file alone; --eval-checkpoint, which needs only the weights, still plays it."""
+def test_checkpoint_with_the_old_hand_written_adam_state_cannot_be_resumed(kind, tmp_path):
+    """Checkpoints of the versions with their own Adam class hold its state layout (steps, exp_avg, exp_avg_sq,
+    lr), not torch.optim's: --resume says so in one line and leaves the file alone; --eval-checkpoint, which
+    needs only the weights, still plays it."""
     mod = SCRIPTS[kind]
     result = mod.train(mod.Args(total_timesteps=512, log_dir=str(tmp_path), save_model=True, eval_episodes=0))
     path = os.path.join(result["run_dir"], "agent.pt")
     state = torch.load(path, weights_only=True)
-    state["optimizer"] = torch.optim.Adam(result["agent"].parameters()).state_dict()
+    params = list(result["agent"].parameters())
+    zeros = [torch.zeros_like(p) for p in params]
+    state["optimizer"] = {"steps": torch.tensor(4.0), "exp_avg": zeros, "exp_avg_sq": zeros, "lr": 1e-3}
     torch.save(state, path)
     before = open(path, "rb").read()
     out = run_script(FILES[kind], "--resume", path)
@@ -288,3 +290,15 @@ def test_reward_scaler_discount_is_gamma(tmp_path):
     assert scaler.rms.var == pytest.approx(expected.var(), rel=1e-3)
     scaler(np.array([5.0]), valid, np.ones(1, dtype=bool))
     assert scaler.returns[0] == 0.0  # the episode ended: the next one starts its return from 0
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_scripts_use_public_torch_and_tensorboard_api_only(kind):
+    """A file people copy must keep working with the torch they have: no private torch ops (`torch._...`),
+    no SummaryWriter internals (`file_writer`), and the optimizer is torch.optim's."""
+    source = open(os.path.join(ROOT, FILES[kind])).read()
+    tree = ast.parse(source)
+    private = [ast.unparse(n) for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr.startswith("_")
+               and not (n.attr.startswith("__") and n.attr.endswith("__"))]  # fmt: skip
+    assert not private, private
+    assert "file_writer" not in source and "torch.optim.Adam(" in source and "clip_grad_norm_(" in source

@@ -106,6 +106,7 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
             for name, value in state_full[key].items():
                 assert torch.equal(torch.as_tensor(state_cut[key][name]), torch.as_tensor(value)), (key, name)
     opt_full, opt_cut = state_full["optimizer"], state_cut["optimizer"]
-    assert torch.equal(opt_full["steps"], opt_cut["steps"]) and opt_full["lr"] == opt_cut["lr"]
-    for key in ("exp_avg", "exp_avg_sq"):
-        assert all(torch.equal(a, b) for a, b in zip(opt_full[key], opt_cut[key], strict=True)), key
+    assert opt_full["param_groups"] == opt_cut["param_groups"] and len(opt_full["state"]) > 0
+    for index, moments in opt_full["state"].items():
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(moments[key], opt_cut["state"][index][key]), (index, key)
