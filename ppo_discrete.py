@@ -194,8 +194,9 @@ class RunningMeanStd:
 
 
 # %% Rollout
-def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms):
-    """Step all envs `num_steps` times with the current policy, updating `obs_rms` (None: off) on the way.
+def collect_rollout(envs, agent, actor, next_obs, autoreset, num_steps, device, obs_rms):
+    """Step all envs `num_steps` times with the current policy, updating `obs_rms` (None: off) on the way;
+    `actor` is `agent.actor` as a numpy function (`as_numpy`: the same logits, cheaper on a few rows).
     Returns the rollout tensors, each (num_steps, num_envs, ...), and the observation and autoreset flags the
     next rollout starts from.
 
@@ -211,7 +212,6 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     actions = np.zeros((num_steps, num_envs), dtype=np.int64)
     rewards = np.zeros((num_steps, num_envs), dtype=np.float32)
     terminations, truncations, valid = (np.zeros((num_steps, num_envs), dtype=bool) for _ in range(3))
-    actor = as_numpy(agent.actor)  # the same function in numpy: cheaper per call on a few rows (see Plumbing)
     # The sampling noise of all T steps at once, from torch's CPU generator (which --seed sets and checkpoints
     # keep): the same numbers as T draws of one step each (a test checks).
     gumbel = (-torch.empty(num_steps, num_envs, envs.single_action_space.n).exponential_().log()).numpy()
@@ -279,7 +279,7 @@ def approx_kl(logratio: torch.Tensor) -> torch.Tensor:
 
 def ppo_update(agent, optimizer, batch, generator, *, epochs, num_minibatches, clip_coef, ent_coef, vf_coef,
                max_grad_norm, norm_adv=True, clip_vloss=False, target_kl=None) -> dict:  # fmt: skip
-    """K epochs of minibatch gradient steps on the clipped surrogate; returns the logged statistics.
+    """K epochs of minibatch gradient steps on the clipped surrogate; returns what the logged statistics need.
     Target-KL rule: once a minibatch's approximate KL, computed on the parameters its step would change,
     exceeds `target_kl`, the whole update stops (both loops) without taking that step."""
     params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -327,7 +327,8 @@ def ppo_update(agent, optimizer, batch, generator, *, epochs, num_minibatches, c
         else:
             continue
         break  # the inner loop stopped on target_kl: leave the epoch loop too (PITFALLS 7)
-    return update_stats(batch, logratios, clip_coef, grad_steps, pg_loss, v_loss, entropy_loss)
+    losses = {"policy_loss": pg_loss, "value_loss": v_loss, "entropy": entropy_loss}  # of the last step taken
+    return {"logratios": logratios, "grad_steps": grad_steps, **losses}
 
 
 # %% Training loop
@@ -362,7 +363,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
                 optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
             rollout_start = time.perf_counter()
             rollout, state.next_obs, state.autoreset = collect_rollout(
-                envs, agent, state.next_obs, state.autoreset, args.num_steps, device, obs_rms
+                envs, agent, as_numpy(agent.actor), state.next_obs, state.autoreset, args.num_steps, device, obs_rms
             )
             out.record_episodes(state, rollout["rewards"], rollout, args.target_return, args.target_window)
             if state.solved:
@@ -382,6 +383,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
                 )  # fmt: skip
             except FloatingPointError as e:
                 out.diverged(e, state)
+            stats = update_stats(batch, stats, args.clip_coef)
             out.log_iteration(state, optimizer.param_groups[0]["lr"], stats, rollout_start, update_start)
             if args.save_every and iteration % args.save_every == 0:
                 checkpoint()
@@ -471,12 +473,12 @@ def seed_everything(seed: int, deterministic_kernels: bool, threads: int) -> Non
         torch.set_num_threads(threads)
 
 
-def update_stats(batch: dict, logratios: list, clip_coef: float, grad_steps: int, pg_loss, v_loss, entropy_loss):
+def update_stats(batch: dict, update: dict, clip_coef: float) -> dict:
     """The update's logged diagnostics: KL estimates, clip fraction, explained variance, the last step's losses."""
     out = {**dict.fromkeys(("approx_kl", "old_approx_kl", "clipfrac", "explained_variance"), float("nan")),
-           "grad_steps": grad_steps}  # fmt: skip
-    if logratios:
-        logratio = torch.cat(logratios)
+           "grad_steps": update["grad_steps"]}  # fmt: skip
+    if update["logratios"]:
+        logratio = torch.cat(update["logratios"])
         ratio = logratio.exp()
         stats = [approx_kl(logratio), -logratio.mean(), ((ratio - 1.0).abs() > clip_coef).float().mean()]
         out.update(zip(("approx_kl", "old_approx_kl", "clipfrac"), torch.stack(stats).tolist(), strict=True))
@@ -484,8 +486,8 @@ def update_stats(batch: dict, logratios: list, clip_coef: float, grad_steps: int
     var_y = y_true.var().item() if len(y_true) > 1 else 0.0
     if var_y != 0:
         out["explained_variance"] = 1 - (y_true - y_pred).var().item() / var_y
-    if grad_steps:
-        out.update(policy_loss=pg_loss.item(), value_loss=v_loss.item(), entropy=entropy_loss.item())
+    if update["grad_steps"]:
+        out.update({key: update[key].item() for key in ("policy_loss", "value_loss", "entropy")})
     return out
 
 

@@ -97,8 +97,9 @@ def floors(mod, args, repeats: int) -> dict:
 
     def rollout_floor():
         start = time.perf_counter()
+        actor = mod.as_numpy(agent.actor) if hasattr(mod, "as_numpy") else mod.as_function(agent.actor)
         rollout, state["obs"], state["autoreset"] = mod.collect_rollout(
-            envs, agent, state["obs"], state["autoreset"], args.num_steps, device, obs_rms, *extra
+            envs, agent, actor, state["obs"], state["autoreset"], args.num_steps, device, obs_rms, *extra
         )
         state["rollout"] = rollout
         return batch, time.perf_counter() - start

@@ -54,6 +54,11 @@ def test_gae_hand_built_episode_ends(mod):
     assert adv[:, 0].tolist() == [3.5, 1.0, 4.5, 3.0]
 
 
+def actor_of(mod, agent):
+    """The actor function `train` hands each rollout, built anew for it."""
+    return mod.as_function(agent.actor) if mod is SCRIPTS["continuous"] else mod.as_numpy(agent.actor)
+
+
 def make_args(mod, env_id, **kw):
     return mod.Args(env=env_id, vectorization="sync", **kw)
 
@@ -65,7 +70,9 @@ def rollout_for(mod, args, agent, num_steps):
     extra = [mod.RunningMeanStd(envs.single_observation_space.shape) if args.norm_obs else None]
     if mod is SCRIPTS["continuous"]:
         extra.append(mod.RewardScaler(args.num_envs, args.gamma) if args.norm_reward else None)
-    rollout, _, _ = mod.collect_rollout(envs, agent, next_obs, autoreset, num_steps, torch.device("cpu"), *extra)
+    rollout, _, _ = mod.collect_rollout(
+        envs, agent, actor_of(mod, agent), next_obs, autoreset, num_steps, torch.device("cpu"), *extra
+    )
     envs.close()
     return rollout
 
@@ -395,5 +402,7 @@ def test_rollout_refuses_a_same_step_autoreset_vector_env(mod):
     obs, _ = envs.reset(seed=0)
     extra = (None,) if mod is SCRIPTS["continuous"] else ()
     with pytest.raises(ValueError, match="NEXT_STEP"):
-        mod.collect_rollout(envs, agent, obs, np.zeros(2, dtype=bool), 4, torch.device("cpu"), None, *extra)
+        mod.collect_rollout(
+            envs, agent, actor_of(mod, agent), obs, np.zeros(2, dtype=bool), 4, torch.device("cpu"), None, *extra
+        )
     envs.close()
