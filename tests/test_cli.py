@@ -6,6 +6,7 @@ import dataclasses
 import glob
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -302,3 +303,31 @@ def test_scripts_use_public_torch_and_tensorboard_api_only(kind):
                and not (n.attr.startswith("__") and n.attr.endswith("__"))]  # fmt: skip
     assert not private, private
     assert "file_writer" not in source and "torch.optim.Adam(" in source and "clip_grad_norm_(" in source
+
+
+def test_readme_tutorial_map_points_at_the_definitions():
+    """README's map from the paper and the implementation details to the code: every linked name is defined
+    (`def` or `class`) exactly at the linked line of that file, a row names the same function in both files
+    unless a cell says the piece is not in that script, and the sections come in the documented order."""
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    section = readme.split("## Reading the scripts", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "](ppo_" in line]
+    assert len(rows) >= 15
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")][1:]
+        names = []
+        for cell, path in zip(cells, FILES.values(), strict=True):
+            if cell == "(none)":
+                names.append(None)
+                continue
+
+            name, linked, line = re.fullmatch(r"\[`(\w+)`\]\((ppo_\w+\.py)#L(\d+)\)", cell).groups()
+            assert linked == path, row
+            source = open(os.path.join(ROOT, path)).read().splitlines()
+            assert re.match(rf"(def|class) {name}\b", source[int(line) - 1]), (path, name, line)
+            names.append(name)
+        assert None in names or names[0] == names[1], row
+    for path in FILES.values():
+        titles = [line[5:].strip() for line in open(os.path.join(ROOT, path)) if line.startswith("# %% ")]
+        expected = ["Args", "Envs", "Agent", "Rollout", "GAE", "Update", "Training loop"]
+        assert titles[:-1] == expected and titles[-1].startswith("Plumbing"), titles
