@@ -68,14 +68,15 @@ OWN_FLAGS = {"env", "seed", "total-timesteps", "eval-episodes", "log-dir", "targ
 # The default search spaces, one `flag=kind:args` per searched flag (the grammar of --space):
 #   float:LO:HI, loguniform:LO:HI, int:LO:HI (both ends included), choice:A,B,C (each choice may hold several
 #   words, "64 64"), bool (--flag or --no-flag). `hidden-width=...` stands for `--hidden-sizes W W`.
-# The rollout shapes are powers of two from 128 transitions up, so every num-minibatches choice divides them.
+# The rollout shapes are powers of two from 256 transitions up, so every num-minibatches choice divides them,
+# and minibatches hold 16 rows or more: the costliest corner takes about 10x the gradient steps of the defaults.
 DEFAULT_SPACES = {
     "ppo_discrete.py": [
         "learning-rate=loguniform:1e-4:1e-2",  # default 2.5e-3
         "num-envs=choice:4,8,16",  # 8
-        "num-steps=choice:32,64,128,256",  # 64
-        "update-epochs=int:2:16",  # 10
-        "num-minibatches=choice:1,2,4,8,16,32",  # 4
+        "num-steps=choice:64,128,256",  # 64
+        "update-epochs=int:2:12",  # 10
+        "num-minibatches=choice:1,2,4,8,16",  # 4
         "gamma=float:0.95:0.999",  # 0.99
         "gae-lambda=float:0.8:1.0",  # 0.95
         "clip-coef=float:0.1:0.4",  # 0.2
@@ -86,9 +87,9 @@ DEFAULT_SPACES = {
     "ppo_continuous.py": [
         "learning-rate=loguniform:1e-4:5e-3",  # default 1e-3
         "num-envs=choice:1,4,8,16",  # 8
-        "num-steps=choice:128,256,512,1024,2048",  # 128
-        "update-epochs=int:2:16",  # 10
-        "num-minibatches=choice:1,2,4,8,16,32",  # 16
+        "num-steps=choice:256,512,1024,2048",  # 128
+        "update-epochs=int:2:12",  # 10
+        "num-minibatches=choice:1,2,4,8,16",  # 16
         "gamma=float:0.9:0.999",  # 0.95
         "gae-lambda=float:0.8:1.0",  # 0.95
         "clip-coef=float:0.1:0.4",  # 0.2
@@ -225,7 +226,9 @@ def parse_param(spec: str) -> Param:
 def fit_minibatches(flags: list[str]) -> list[str]:
     """A sampled --num-minibatches that does not divide the rollout (possible only with a user's own shapes) is
     replaced by the largest number that divides both; the scripts would refuse it."""
-    value = {f: flags[i + 1] for i, f in enumerate(flags[:-1]) if f in ("--num-envs", "--num-steps", "--num-minibatches")}
+    value = {
+        f: flags[i + 1] for i, f in enumerate(flags[:-1]) if f in ("--num-envs", "--num-steps", "--num-minibatches")
+    }
     if len(value) == 3:
         batch = int(value["--num-envs"]) * int(value["--num-steps"])
         i = len(flags) - 1 - flags[::-1].index("--num-minibatches")
@@ -326,7 +329,8 @@ def report_grid() -> tuple[list[str], int, list[list], list[dict]]:
     i = REPORT_CARTPOLE.index("--total-timesteps")
     fixed, budget = REPORT_CARTPOLE[:i] + REPORT_CARTPOLE[i + 2 :], int(REPORT_CARTPOLE[i + 1])
     trials = [{"clip-coef": str(clip), "vf-coef": str(c1), "ent-coef": str(c2),
-               "learning-rate": "1e-3" if clip == 0.1 else "1e-4"} for clip, c1, c2 in REPORT_CARTPOLE_ROWS]  # fmt: skip
+               "learning-rate": "1e-3" if clip == 0.1 else "1e-4"}
+              for clip, c1, c2 in REPORT_CARTPOLE_ROWS]  # fmt: skip
     space = [[name, "choice", sorted({t[name] for t in trials})] for name in trials[0]]
     return fixed, budget, space, trials
 
@@ -374,9 +378,18 @@ def open_storage(spec: str, heartbeat: int):
     callback = "heartbeat_stale_trial_callback"
     if callback not in inspect.signature(optuna.storages.RDBStorage).parameters:
         callback = "failed_trial_callback"
-    return optuna.storages.RDBStorage(spec, engine_kwargs={"pool_pre_ping": True, "connect_args": connect},
-                                      heartbeat_interval=heartbeat, grace_period=2 * heartbeat,
-                                      **{callback: retry})  # fmt: skip
+    import sqlalchemy.exc
+
+    for attempt in range(5):
+        try:
+            return optuna.storages.RDBStorage(spec, engine_kwargs={"pool_pre_ping": True, "connect_args": connect},
+                                              heartbeat_interval=heartbeat, grace_period=2 * heartbeat,
+                                              **{callback: retry})  # fmt: skip
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
+            # Workers started together on an empty database race to create Optuna's tables; the loser retries.
+            if attempt == 4:
+                raise
+            time.sleep(0.5 + attempt)
 
 
 def make_sampler_and_pruner(setup: Setup, pruner: str):
@@ -597,7 +610,8 @@ class TrialRun:
 
     def value(self, until: int | None = None) -> float:
         """The objective over all runs, from their episodes up to env step `until` (None: all of them)."""
-        scores = [self.setup.run_score(e, *run.episodes_until(until)) for (e, _), run in zip(self.jobs, self.runs)]
+        started = zip(self.jobs, self.runs, strict=False)  # the runs started so far: the first jobs
+        scores = [self.setup.run_score(e, *run.episodes_until(until)) for (e, _), run in started]
         return sum(scores) / len(scores) if scores and not any(math.isnan(s) for s in scores) else math.nan
 
     def poll(self) -> str | None:
@@ -624,13 +638,13 @@ class TrialRun:
     def results(self) -> list[dict]:
         """Per run: env, seed, env steps taken, score, and how it ended."""
         out = []
-        for (e, seed), run in zip(self.jobs, self.runs):
+        for (e, seed), run in zip(self.jobs, self.runs, strict=False):
+            last = run.returns[-FINAL_EPISODES:]
+            ended = "stopped" if run.killed else "diverged" if run.returncode == 1 else "done"
             out.append({"env": self.setup.envs[e], "seed": seed, "env_steps": run.env_steps(),
                         "score": self.setup.run_score(e, run.returns, run.steps, run.solved_at),
-                        "episodes": len(run.returns),
-                        "last100": sum(run.returns[-100:]) / max(1, len(run.returns[-100:])),
-                        "solved_at": run.solved_at,
-                        "ended": "stopped" if run.killed else ("diverged" if run.returncode == 1 else "done")})  # fmt: skip
+                        "episodes": len(run.returns), "last100": sum(last) / max(1, len(last)),
+                        "solved_at": run.solved_at, "ended": ended})  # fmt: skip
         return out
 
     def close(self, kill: bool) -> None:
@@ -735,7 +749,7 @@ def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int
                 "its result is dropped")  # fmt: skip
         failures_in_row = failures_in_row + 1 if outcome == "failed" else 0
         if failures_in_row >= 3:
-            fail(f"3 trials in a row failed, the last with: {tr.trial.user_attrs.get('error')}", code=1)
+            raise Stop(f"3 trials in a row failed, the last with: {tr.trial.user_attrs.get('error')}")
 
     try:
         remove_dead_run_dirs()
@@ -774,7 +788,7 @@ def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int
                     say(f"{finished} of {trials} trials finished, {running} running elsewhere: waiting for them")
                     waiting_said = True
             time.sleep(0.5)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop the runs, and leave the trials to be run again
+    except (KeyboardInterrupt, Stop) as stop:  # Ctrl-C, SIGTERM, failures: stop the runs, queue their trials again
         for tr in active:
             tr.close(kill=True)
             try:
@@ -783,8 +797,14 @@ def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int
                 retry(study, frozen, "its worker was stopped")
             except (ValueError, optuna.exceptions.UpdateFinishedTrialError):
                 pass  # already failed by another worker, which queued it again
+        if isinstance(stop, Stop):
+            fail(str(stop), code=1)
         say("interrupted")
         sys.exit(130)
+
+
+class Stop(Exception):
+    """Trials keep failing: the worker stops (exit 1)."""
 
 
 # %% The report
@@ -804,8 +824,9 @@ def write_report(study, setup: Setup, label: str, out_dir: str) -> str:
     lines = [f"# Study `{study.study_name}`", "",
              f"`{setup.script}` on {', '.join(setup.envs)}, {setup.total_timesteps:,} env steps a run, seeds "
              f"1-{setup.seeds}; storage `{label}`.", "", f"Objective: {setup.describe()}", "",
-             f"Trials: **{len(complete)} complete, {len(pruned)} pruned, {len(failed)} failed**"
-             f" ({len(by_state[TrialState.RUNNING])} running, {len(by_state[TrialState.WAITING])} waiting).", ""]  # fmt: skip
+             f"Trials: **{len(complete)} complete, {len(pruned)} pruned, {len(failed)} failed** "
+             f"({len(by_state[TrialState.RUNNING])} running, {len(by_state[TrialState.WAITING])} waiting).",
+             ""]  # fmt: skip
     lines.append(f"Compute: {steps(trials):,} env steps in all ({steps(complete):,} in complete trials, "
                  f"{steps(pruned):,} in pruned ones, {steps(failed):,} recorded in failed ones: a trial whose worker "
                  "died records none).")  # fmt: skip
@@ -958,6 +979,17 @@ def resolve(opts: argparse.Namespace) -> tuple[Setup, list[dict]]:
     clash = {p.name for p in params} & {w[2:] for w in words}
     if clash:
         fail(f"--{clash.pop()} is both searched (--space) and fixed (--fixed)")
+    largest = {}  # the largest --num-envs and --num-steps a trial can get, where the space or --fixed says
+    for p in params:
+        if p.kind in ("int", "choice") and p.name in ("num-envs", "num-steps"):
+            values = [int(v) for v in (p.args if p.kind == "choice" else p.args[1:]) if str(v).isdigit()]
+            largest[p.name] = max(values, default=0)
+    for flag in ("num-envs", "num-steps"):
+        if f"--{flag}" in fixed[:-1]:
+            largest[flag] = int(fixed[fixed.index(f"--{flag}") + 1])
+    if len(largest) == 2 and largest["num-envs"] * largest["num-steps"] > budget:
+        fail(f"--total-timesteps {budget} is less than the largest rollout the space can sample, "
+             f"{largest['num-envs']} x {largest['num-steps']}: raise it, or narrow --space")  # fmt: skip
 
     references = None
     if len(opts.env) > 1 and not opts.target:
@@ -998,6 +1030,8 @@ def main() -> None:
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    # We record heartbeats ourselves (see work()); Optuna warns about them outside Study.optimize.
+    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
     try:
         storage = open_storage(storage_spec, opts.heartbeat)
     except Exception as e:
