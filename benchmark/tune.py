@@ -37,6 +37,7 @@ import argparse
 import ctypes
 import datetime
 import glob
+import inspect
 import json
 import math
 import os
@@ -361,25 +362,22 @@ def retry(study, trial, why: str = "") -> None:
 
 
 def open_storage(spec: str, heartbeat: int):
+    """A journal file (a path), or a database (a URL) whose heartbeat fails and retries a dead worker's trial."""
     import optuna
-    from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
 
     if "://" not in spec:
+        from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+
         os.makedirs(os.path.dirname(os.path.abspath(spec)), exist_ok=True)
         # The open() lock works where symlinks do not (some network and container filesystems).
         return optuna.storages.JournalStorage(JournalFileBackend(spec, lock_obj=JournalFileOpenLock(spec)))
+    import sqlalchemy.exc
     from sqlalchemy.engine import make_url
 
-    url = make_url(spec)
-    connect = {"connect_timeout": 10} if url.get_backend_name() == "postgresql" else {}
-    # Optuna 4.9 renamed failed_trial_callback; the extra allows 4.2 on.
-    import inspect
-
-    callback = "heartbeat_stale_trial_callback"
+    connect = {"connect_timeout": 10} if make_url(spec).get_backend_name() == "postgresql" else {}
+    callback = "heartbeat_stale_trial_callback"  # Optuna 4.9's name for failed_trial_callback; we take 4.2 on
     if callback not in inspect.signature(optuna.storages.RDBStorage).parameters:
         callback = "failed_trial_callback"
-    import sqlalchemy.exc
-
     for attempt in range(5):
         try:
             return optuna.storages.RDBStorage(spec, engine_kwargs={"pool_pre_ping": True, "connect_args": connect},
@@ -671,7 +669,7 @@ def reap_dead_workers(study, storage, me: dict) -> None:
         worker = trial.user_attrs.get("worker")
         if worker is None:  # between ask() and its first attribute: only a worker killed right there stays so
             dead = (now - trial.datetime_start).total_seconds() > 120
-        elif worker["host"] != me["host"] or worker["pid"] == me["pid"]:
+        elif worker["host"] != me["host"] or worker == me:  # another machine's, or this worker's own
             continue
         else:
             dead = not alive(worker["pid"], worker["start"])
