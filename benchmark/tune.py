@@ -62,6 +62,7 @@ PENALTY = 2.0  # a seed that never reaches --target costs this many budgets of e
 CHECKPOINTS = 10  # intermediate values at 10%, 20%, ..., 90% of the budget
 TARGET_WINDOW = 20  # the scripts' --target-window default: R20, as in the report
 FINAL_EPISODES = 100  # without --target: the mean of the last 100 training episodes
+POLL_S = 0.25  # how often runs are read: a run passes a checkpoint by at most this before it can be paused
 TMP_PREFIX = "ppo_tune_"  # run directories are <tmp>/ppo_tune_<worker pid>_*: a dead worker's can be found
 # Flags tune.py sets itself on every run; --space and --fixed may not name them.
 OWN_FLAGS = {"env", "seed", "total-timesteps", "eval-episodes", "log-dir", "target-return"}
@@ -499,6 +500,7 @@ class Run:
         self.solved_at: int | None = None  # first step at which the last TARGET_WINDOW returns reach the target
         self.returncode: int | None = None
         self.killed = False
+        self.paused = False  # stopped (SIGSTOP) at a checkpoint, waiting for its trial's other runs
         self._csv, self._offset, self._partial = None, 0, ""
         self._tail: str | None = None  # the end of the run's output, kept when its directory is removed
 
@@ -526,6 +528,21 @@ class Run:
                     if np.mean(window) >= self.target:
                         self.solved_at = int(cols[0])
         self.returncode = returncode
+
+    def signal(self, sig: int) -> None:
+        """To the run's whole process group: envs in subprocesses too."""
+        try:
+            os.killpg(self.proc.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def pause(self) -> None:
+        self.signal(signal.SIGSTOP)
+        self.paused = True
+
+    def resume(self) -> None:
+        self.signal(signal.SIGCONT)
+        self.paused = False
 
     def reached(self, step: int) -> bool:
         return self.returncode is not None or (bool(self.steps) and self.steps[-1] >= step)
@@ -559,14 +576,11 @@ class Run:
         return f"exit {self.returncode}: {lines[-1] if lines else '(no output)'}"
 
     def close(self, kill: bool = False) -> None:
-        """Stop the run if it is still going (SIGKILL to its whole process group: envs in subprocesses too),
-        read its last rows, and remove its directory."""
+        """Stop the run if it is still going (SIGKILL, which a paused process gets too), read its last rows, and
+        remove its directory."""
         if kill and self.proc.poll() is None:
             self.killed = True
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            self.signal(signal.SIGKILL)
         self.proc.wait()
         self.poll()
         self._tail = self.last_output()
@@ -579,7 +593,12 @@ class Run:
 
 class TrialRun:
     """A trial in progress: its flags, its runs (one per env and seed, started as slots free up), the
-    checkpoints reported so far."""
+    checkpoints reported so far.
+
+    Its runs go through the checkpoints in lockstep: a run that has passed the next checkpoint while another
+    run of the trial has not, and that one is waiting for a slot (not started yet, or paused), is paused
+    (SIGSTOP) and gives it its slot. So a trial with more runs than slots is judged at 10% of the budget
+    after about 10% of its compute, not after its first runs have finished."""
 
     def __init__(self, trial, setup: Setup, worker: dict):
         self.trial, self.setup = trial, setup
@@ -588,6 +607,7 @@ class TrialRun:
         self.commands = [setup.command(e, s, self.flags) for e, s in self.jobs]
         self.runs: list[Run] = []  # started so far, in the order of self.jobs
         self.reported = 0  # checkpoints done
+        self.pruned_at: tuple[int, float] | None = None  # (step, value) of the checkpoint that pruned it
         trial.set_user_attr("worker", worker)
         trial.set_user_attr("flags", shlex.join(self.flags))
         trial.set_user_attr("commands", [shlex.join(c) for c in self.commands])  # no --log-dir, no password
@@ -596,7 +616,26 @@ class TrialRun:
         return len(self.runs) < len(self.jobs)
 
     def running(self) -> int:
-        return sum(r.returncode is None for r in self.runs)
+        return sum(r.returncode is None and not r.paused for r in self.runs)
+
+    def checkpoint(self) -> int | None:
+        """The env step of the next checkpoint to report; None once all are."""
+        if self.reported >= CHECKPOINTS - 1:
+            return None
+        return self.setup.total_timesteps * (self.reported + 1) // CHECKPOINTS
+
+    def may_resume(self) -> list[Run]:
+        """Paused runs that are behind the next checkpoint, so may go on."""
+        step = self.checkpoint()
+        return [r for r in self.runs if r.paused and (step is None or not r.reached(step))]
+
+    def hold(self) -> None:
+        """Pause the runs that have passed the next checkpoint if a run behind it is waiting for a slot."""
+        step = self.checkpoint()
+        if step is not None and (self.pending() or self.may_resume()):
+            for r in self.runs:
+                if r.returncode is None and not r.paused and r.reached(step):
+                    r.pause()
 
     def start_next(self) -> Run:
         env_index, seed = self.jobs[len(self.runs)]
@@ -629,9 +668,12 @@ class TrialRun:
                 continue
             self.trial.report(value, step)
             if self.trial.should_prune():
-                say(f"trial {self.trial.number} pruned at step {step:,}: {value:.4g}")
+                self.pruned_at = (step, value)
                 return "pruned"
-        return "complete" if not self.pending() and self.running() == 0 else None
+        if not self.pending() and all(r.returncode is not None for r in self.runs):
+            return "complete"
+        self.hold()
+        return None
 
     def results(self) -> list[dict]:
         """Per run: env, seed, env steps taken, score, and how it ended."""
@@ -737,6 +779,9 @@ def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int
                     f"{best.value:.4g} [{counts()[0]}/{trials} finished]")  # fmt: skip
             elif outcome == "pruned":
                 study.tell(tr.trial, state=TrialState.PRUNED)
+                step, value = tr.pruned_at
+                say(f"trial {tr.trial.number} pruned at step {step:,}: {value:.4g}; its runs are stopped "
+                    f"[{counts()[0]}/{trials} finished]")  # fmt: skip
             else:
                 error = next(r.error() for r in tr.runs if r.returncode is not None and r.error())
                 tr.trial.set_user_attr("error", error)
@@ -762,7 +807,12 @@ def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int
                     active.remove(tr)
                     end(tr, outcome)
             free = workers - sum(tr.running() for tr in active)
-            while free > 0:  # the started trials' next runs first, then a new trial if the study wants one
+            while free > 0:  # paused runs that may go on first, then the started trials' next runs, then a new trial
+                paused = next((r for t in active for r in t.may_resume()), None)
+                if paused is not None:
+                    paused.resume()
+                    free -= 1
+                    continue
                 tr = next((t for t in active if t.pending()), None)
                 if tr is None:
                     if time.time() < next_check:
@@ -785,7 +835,7 @@ def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int
                 if not waiting_said:
                     say(f"{finished} of {trials} trials finished, {running} running elsewhere: waiting for them")
                     waiting_said = True
-            time.sleep(0.5)
+            time.sleep(POLL_S)
     except (KeyboardInterrupt, Stop) as stop:  # Ctrl-C, SIGTERM, failures: stop the runs, queue their trials again
         for tr in active:
             tr.close(kill=True)

@@ -150,17 +150,17 @@ def test_killed_worker_journal(tmp_path):
 
 def test_pruned_trial_leaves_nothing(tmp_path):
     """A pruner that prunes every trial after warmup (threshold above any return): the pruned trial's processes
-    are gone, and its directories removed, before the next trial starts."""
+    are gone, and its directories removed, before the next trial starts. 3 seeds on 2 slots: the runs go through
+    the checkpoints in lockstep (one paused while the third catches up), so all three stop near the checkpoint."""
     journal = str(tmp_path / "p.journal")
     w = Worker(tmp_path, "p", "--script", "ppo_discrete.py", "--env", "CartPole-v1", "--total-timesteps", "40000",
-               "--seeds", "2", "--workers", "2", "--trials", "2", "--study", "p", "--storage", journal,
+               "--seeds", "3", "--workers", "2", "--trials", "2", "--study", "p", "--storage", journal,
                "--space", "learning-rate=loguniform:1e-4:3e-3", "--fixed",
                "--num-envs 2 --num-steps 64 --update-epochs 2", "--pruner", "threshold:1e9")  # fmt: skip
-    w.wait_for(r"trial 0 pruned at step ([\d,]+)")
-    first = w.run_pids()[:2]
-    w.wait_for(r"trial 1 started")
-    assert not any(alive(p) for p in first)
-    assert len(run_dirs(tmp_path)) <= 2  # trial 1's own, at most
+    w.wait_for(r"trial 0 pruned at step [\d,]+: .*; its runs are stopped")  # printed once they are
+    first = [int(p) for p in re.findall(r"trial 0: CartPole-v1 seed \d started \(pid (\d+)\)", w.text())]
+    assert len(first) == 3 and not any(alive(p) for p in first)
+    assert len(run_dirs(tmp_path)) <= 3  # trial 1's own, at most
     w.finish()
     wait_dead(w.run_pids(), timeout=1)
     assert not run_dirs(tmp_path)
@@ -169,8 +169,11 @@ def test_pruned_trial_leaves_nothing(tmp_path):
     for t in study.get_trials():
         assert t.state.name == "PRUNED"
         assert max(t.intermediate_values) == 12000  # checkpoint 3 of 10: the first after the 25% warmup
-        assert 2 * 12000 <= t.user_attrs["env_steps"] < 2 * 40000
-        assert {r["ended"] for r in t.user_attrs["runs"]} == {"stopped"}
+        runs = t.user_attrs["runs"]
+        assert len(runs) == 3 and {r["ended"] for r in runs} == {"stopped"}
+        # Without the lockstep the first two would run to 40,000 before the third starts; a run overshoots a
+        # checkpoint by what it does between two polls, thousands of steps at these sizes.
+        assert all(12000 <= r["env_steps"] < 30000 for r in runs)
 
 
 # %% PostgreSQL
