@@ -24,9 +24,10 @@ over all seeds (and envs):
     values each run's return is normalized first, (R - random policy) / (reference - random policy), where
     the reference is --reference or gymnasium's `reward_threshold` for the env: 0 is random, 1 the reference.
 Pruning: the runs' episodes.csv files are read while they train; at 10%, 20%, ... of the budget, once every
-run of the trial has got there, the trial reports the objective its runs would have if they ended at that
-step, and Optuna's median pruner (after 5 complete trials, from 25% of the budget on) stops the trial if it
-is worse than the median of the complete ones there: its processes are killed and their directories removed.
+run of the trial has got there (they go in lockstep: one that is ahead is paused while another waits for a
+slot), the trial reports the objective its runs would have if they ended at that step, and Optuna's median
+pruner (after 5 complete trials, from 25% of the budget on) stops the trial if it is worse than the median of
+the complete ones there: its processes are killed and their directories removed.
 A worker that dies mid-trial: with a database, Optuna's heartbeat marks its trial failed after twice
 --heartbeat seconds and the trial is queued to run again; with a journal file (one machine, no heartbeat),
 every trial records its worker's host and pid, and a worker that finds a running trial of this host whose
