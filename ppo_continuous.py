@@ -725,11 +725,11 @@ def save_checkpoint(path: str, agent, optimizer, args: Args, obs_rms, reward_sca
     loop["rng"] = {"torch": torch.get_rng_state(), "generator": generator.get_state(), "numpy": numpy_state,
                    "python": random.getstate()}  # fmt: skip
     loop["envs"] = env_state(envs)
-    state = {"script": SCRIPT, "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
-             "args": dataclasses.asdict(args), "global_step": loop["global_step"],
-             "obs_rms": None if obs_rms is None else rms_state(obs_rms), "loop": loop,
-             "reward_rms": None if reward_scaler is None else rms_state(reward_scaler.rms)}  # fmt: skip
-    torch.save(state, f"{path}.tmp")
+    contents = {"script": SCRIPT, "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
+                "args": dataclasses.asdict(args), "global_step": loop["global_step"],
+                "obs_rms": None if obs_rms is None else rms_state(obs_rms), "loop": loop,
+                "reward_rms": None if reward_scaler is None else rms_state(reward_scaler.rms)}  # fmt: skip
+    torch.save(contents, f"{path}.tmp")
     os.replace(f"{path}.tmp", path)
 
 
@@ -743,16 +743,16 @@ def load_rms(rms: RunningMeanStd, state: dict) -> RunningMeanStd:
     return rms
 
 
-def restore_run(checkpoint: dict, envs, agent, optimizer, obs_rms, reward_scaler, generator) -> LoopState:
-    """--resume: put a checkpoint back into freshly built objects; return the loop's state."""
-    agent.load_state_dict(checkpoint["agent"])
-    optimizer.load_state_dict(checkpoint["optimizer"])
+def restore_run(contents: dict, envs, agent, optimizer, obs_rms, reward_scaler, generator) -> LoopState:
+    """--resume: put a checkpoint's contents back into freshly built objects; return the loop's state."""
+    agent.load_state_dict(contents["agent"])
+    optimizer.load_state_dict(contents["optimizer"])
     if obs_rms is not None:
-        load_rms(obs_rms, checkpoint["obs_rms"])
+        load_rms(obs_rms, contents["obs_rms"])
     if reward_scaler is not None:
-        load_rms(reward_scaler.rms, checkpoint["reward_rms"])
-        reward_scaler.returns = checkpoint["loop"]["reward_returns"].numpy().copy()
-    loop = dict(checkpoint["loop"])
+        load_rms(reward_scaler.rms, contents["reward_rms"])
+        reward_scaler.returns = contents["loop"]["reward_returns"].numpy().copy()
+    loop = dict(contents["loop"])
     load_env_state(envs, loop.pop("envs"))
     rng = loop.pop("rng")
     torch.set_rng_state(rng["torch"])

@@ -695,10 +695,10 @@ def save_checkpoint(path: str, agent, optimizer, args: Args, obs_rms, envs, gene
     loop["rng"] = {"torch": torch.get_rng_state(), "generator": generator.get_state(), "numpy": numpy_state,
                    "python": random.getstate()}  # fmt: skip
     loop["envs"] = env_state(envs)
-    state = {"script": SCRIPT, "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
-             "args": dataclasses.asdict(args), "global_step": loop["global_step"],
-             "obs_rms": None if obs_rms is None else rms_state(obs_rms), "loop": loop}  # fmt: skip
-    torch.save(state, f"{path}.tmp")
+    contents = {"script": SCRIPT, "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
+                "args": dataclasses.asdict(args), "global_step": loop["global_step"],
+                "obs_rms": None if obs_rms is None else rms_state(obs_rms), "loop": loop}  # fmt: skip
+    torch.save(contents, f"{path}.tmp")
     os.replace(f"{path}.tmp", path)
 
 
@@ -712,13 +712,13 @@ def load_rms(rms: RunningMeanStd, state: dict) -> RunningMeanStd:
     return rms
 
 
-def restore_run(checkpoint: dict, envs, agent, optimizer, obs_rms, generator: torch.Generator) -> LoopState:
-    """--resume: put a checkpoint back into freshly built objects; return the loop's state."""
-    agent.load_state_dict(checkpoint["agent"])
-    optimizer.load_state_dict(checkpoint["optimizer"])
+def restore_run(contents: dict, envs, agent, optimizer, obs_rms, generator: torch.Generator) -> LoopState:
+    """--resume: put a checkpoint's contents back into freshly built objects; return the loop's state."""
+    agent.load_state_dict(contents["agent"])
+    optimizer.load_state_dict(contents["optimizer"])
     if obs_rms is not None:
-        load_rms(obs_rms, checkpoint["obs_rms"])
-    loop = dict(checkpoint["loop"])
+        load_rms(obs_rms, contents["obs_rms"])
+    loop = dict(contents["loop"])
     load_env_state(envs, loop.pop("envs"))
     rng = loop.pop("rng")
     torch.set_rng_state(rng["torch"])
