@@ -409,7 +409,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             batch = flatten_valid(rollout, advantages, returns)
             update_start = time.perf_counter()
             try:
-                stats = ppo_update(
+                update = ppo_update(
                     agent, optimizer, batch, generator, epochs=args.update_epochs, clip_coef=args.clip_coef,
                     num_minibatches=args.num_minibatches, ent_coef=args.ent_coef, vf_coef=args.vf_coef,
                     max_grad_norm=args.max_grad_norm, norm_adv=args.norm_adv, clip_vloss=args.clip_vloss,
@@ -417,7 +417,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
                 )  # fmt: skip
             except FloatingPointError as e:
                 out.diverged(e, state)
-            stats = update_stats(batch, stats, args.clip_coef)
+            stats = update_stats(batch, update, args.clip_coef)  # the logged diagnostics
             out.log_iteration(state, optimizer.param_groups[0]["lr"], stats, rollout_start, update_start)
             if args.save_every and iteration % args.save_every == 0:
                 checkpoint()
