@@ -57,19 +57,19 @@ class Args:
     """Seed for the environments, torch, numpy and Python's `random`; same seed, same run (on CPU)."""
     total_timesteps: int = 100_000
     """Environment steps to train for, summed over all parallel envs."""
-    num_envs: int = 8
+    num_envs: int = 1
     """Parallel environments; one rollout collects `num_envs * num_steps` transitions."""
-    num_steps: int = 128
+    num_steps: int = 2048
     """Steps each environment takes per rollout (the horizon T of the paper). Typical: 16 to 2048."""
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     """Adam learning rate (shared by actor and critic). Typical: 1e-4 to 3e-3."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over `total_timesteps`."""
-    gamma: float = 0.95
+    gamma: float = 0.995
     """Discount factor. Typical: 0.9 (short-horizon control) to 0.999."""
     gae_lambda: float = 0.95
     """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, high variance)."""
-    num_minibatches: int = 16
+    num_minibatches: int = 32
     """Minibatches per epoch; must divide `num_envs * num_steps`."""
     update_epochs: int = 10
     """Passes over each rollout (K in the paper). Typical: 3 to 20."""
@@ -87,15 +87,15 @@ class Args:
     """Clip the global gradient norm (actor and critic together) to this value."""
     target_kl: float | None = None
     """Stop a rollout's update once a minibatch's approximate KL exceeds this (typical: 0.01 to 0.05); off if unset."""
-    hidden_sizes: tuple[int, ...] = (64, 64)
+    hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layer widths of the actor and of the critic MLP (two separate networks)."""
-    activation: Literal["tanh", "relu"] = "tanh"
+    activation: Literal["tanh", "relu"] = "relu"
     """Hidden-layer activation of both networks."""
     norm_obs: bool = True
     """Normalize observations by a running mean and variance (clipped to +-10), saved with the model."""
     norm_reward: bool = True
     """Scale rewards by the running std of the discounted return (clipped to +-10); logged returns stay raw."""
-    init_log_std: float = 0.0
+    init_log_std: float = -0.5
     """Initial log-std of the Gaussian policy, in units of half the action range (0: std 1, the whole range)."""
     # Run flags: they change where and how fast a run goes and what it writes, not what it learns.
     device: Literal["auto", "cpu", "cuda", "mps"] = "auto"

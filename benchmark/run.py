@@ -97,36 +97,62 @@ def report_suite(seeds: int) -> list[Experiment]:
 
 
 def defaults_suite(seeds: int | None) -> list[Experiment]:
+    """Default flags only, beside `--env` and the budget or stopping rule."""
     return [
         Experiment("cartpole", "ppo_discrete.py", "CartPole-v1", ["--target-return", "500"], seeds or 10, 500.0, True),
         Experiment("acrobot", "ppo_discrete.py", "Acrobot-v1", ["--total-timesteps", "500000"], seeds or 5, -80.0),
         Experiment(
+            "lunarlander", "ppo_discrete.py", "LunarLander-v3", ["--total-timesteps", "1000000"], seeds or 5, 200.0
+        ),  # fmt: skip
+        Experiment(
             "pendulum", "ppo_continuous.py", "Pendulum-v1", ["--target-return", "-200"], seeds or 10, -200.0, True
+        ),  # fmt: skip
+        Experiment(
+            "lunarlandercontinuous",
+            "ppo_continuous.py",
+            "LunarLanderContinuous-v3",
+            ["--total-timesteps", "1000000"],
+            seeds or 3,
+            200.0,
         ),  # fmt: skip
     ]
 
 
-# One preset for all three envs: one env, long rollouts, wider ReLU networks, a narrower initial exploration
-# (std e^-0.5 of the half range) and a longer horizon than the usual 0.99. Measured on seed 1 (see
-# benchmark/README.md): gamma 0.99 left Walker2d-v5 falling after ~250 steps (last-100 mean 1,052 at 1M) where
-# 0.995 walked (4,671 at 625k); at 0.995 an initial log-std of -1 let Hopper-v5 settle on standing still
-# (return 1,000: the alive bonus) and then collapse, which -0.5 avoided.
-MUJOCO_PRESET = ["--total-timesteps", "1000000", "--num-envs", "1", "--num-steps", "2048", "--num-minibatches", "32",
-                 "--update-epochs", "10", "--learning-rate", "3e-4", "--gamma", "0.995", "--hidden-sizes", "256",
-                 "256", "--activation", "relu", "--init-log-std", "-0.5"]  # fmt: skip
-
-
 def mujoco_suite(seeds: int | None) -> list[Experiment]:
+    """HalfCheetah, Hopper and Walker2d at 1M steps with default flags (the MuJoCo preset became the defaults)."""
     return [
-        Experiment(env.split("-")[0].lower(), "ppo_continuous.py", env, MUJOCO_PRESET, seeds or 3, target)
+        Experiment(
+            env.split("-")[0].lower(), "ppo_continuous.py", env, ["--total-timesteps", "1000000"], seeds or 3, target
+        )  # fmt: skip
         for env, target in (("HalfCheetah-v5", 5000.0), ("Hopper-v5", 2500.0), ("Walker2d-v5", 3500.0))
     ]
+
+
+# ppo_continuous.py's defaults until the MuJoCo preset replaced them (issue 17), spelled out so that the two sets
+# can be compared on envs nobody tuned either on.
+OLD_CONTINUOUS = ["--num-envs", "8", "--num-steps", "128", "--num-minibatches", "16", "--update-epochs", "10",
+                  "--learning-rate", "1e-3", "--gamma", "0.95", "--hidden-sizes", "64", "64", "--activation", "tanh",
+                  "--init-log-std", "0"]  # fmt: skip
+# Gymnasium envs that no default was tuned on, with their reward_threshold where they have one.
+BEYOND_CONTINUOUS = (("MountainCarContinuous-v0", 90.0), ("BipedalWalker-v3", 300.0),
+                     ("InvertedPendulum-v5", 950.0), ("InvertedDoublePendulum-v5", 9100.0), ("Reacher-v5", -3.75),
+                     ("Swimmer-v5", 360.0))  # fmt: skip
+
+
+def beyond_suite(seeds: int | None) -> list[Experiment]:
+    """Today's defaults beside the previous ones on envs beyond the named ones, 300k steps each."""
+    exps = []
+    for env, target in BEYOND_CONTINUOUS:
+        name, budget = env.split("-")[0].lower(), ["--total-timesteps", "300000"]
+        exps.append(Experiment(f"{name}_defaults", "ppo_continuous.py", env, budget, seeds or 2, target))
+        exps.append(Experiment(f"{name}_old", "ppo_continuous.py", env, [*budget, *OLD_CONTINUOUS], seeds or 2, target))
+    return exps
 
 
 def suite(name: str, seeds: int | None) -> list[Experiment]:
     if name == "report":
         return report_suite(seeds or 5)
-    return {"defaults": defaults_suite, "mujoco": mujoco_suite}[name](seeds)
+    return {"defaults": defaults_suite, "mujoco": mujoco_suite, "beyond": beyond_suite}[name](seeds)
 
 
 def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
@@ -293,7 +319,7 @@ def plot(summary: dict, out_dir: str, out_dir_name: str) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--suite", choices=["report", "defaults", "mujoco"], required=True)
+    parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "beyond"], required=True)
     parser.add_argument("--seeds", type=int, default=None, help="seeds per experiment (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (each run uses one torch thread)")
     parser.add_argument("--only", default=None, help="run only experiments whose name contains this")
