@@ -113,6 +113,13 @@ class Args:
     """Save a checkpoint (`agent.pt` in the run directory) at the end; Ctrl-C or SIGTERM always saves one."""
     save_every: int = 0
     """Also write the checkpoint every this many iterations, so a crash loses at most that much (0: never)."""
+    save_best: bool = False
+    """Also keep the best policy: `agent_best.pt` (as `agent.pt`), rewritten after each iteration in which the mean
+    return of the last `target_window` training episodes is a new high. Training returns cost no extra episodes but
+    score a stochastic policy over recent updates; with `--eval-every`, the evaluations pick the best instead."""
+    eval_every: int = 0
+    """Every this many iterations, play `eval_episodes` deterministic-policy episodes on a separate env and log
+    eval/mean_return; with `--save-best`, it picks the best checkpoint (0: never)."""
     resume: str | None = None
     """Continue the run that wrote this checkpoint, with its flags, in its run directory; on CPU it ends exactly
     as an uninterrupted run would (weights, optimizer, statistics, RNGs, env states). Not for async envs."""
@@ -352,9 +359,9 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
         state = restore_run(resume[1], envs, agent, optimizer, obs_rms, generator)
     out = RunOutput(args, resume, state)  # the run directory, TensorBoard, episodes.csv, the progress line
 
-    def checkpoint() -> None:
+    def checkpoint(path: str) -> None:
         out.flush()  # the TensorBoard events up to this step first, so a resume never finds them missing
-        save_checkpoint(out.checkpoint_path, agent, optimizer, args, obs_rms, envs, generator, state)
+        save_checkpoint(path, agent, optimizer, args, obs_rms, envs, generator, state)
 
     with stop_on_signal() as interrupted:
         for iteration in range(state.iteration + 1, (state.iteration if state.solved else num_iterations) + 1):
@@ -385,12 +392,18 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
                 out.diverged(e, state)
             stats = update_stats(batch, update, args.clip_coef)  # the logged diagnostics
             out.log_iteration(state, optimizer.param_groups[0]["lr"], stats, rollout_start, update_start)
+            if args.eval_every and iteration % args.eval_every == 0:
+                state.eval_return = out.evaluate_now(agent, obs_rms, device, state.global_step)
+            if args.save_best and out.new_best(state):
+                checkpoint(out.best_path)  # the policy after the update that ended the best iteration
             if args.save_every and iteration % args.save_every == 0:
-                checkpoint()
+                checkpoint(out.checkpoint_path)
             if interrupted:
                 break
+        if args.save_best and state.solved and out.new_best(state):
+            checkpoint(out.best_path)  # the policy that reached --target-return
         if args.save_model or args.save_every or interrupted:
-            checkpoint()
+            checkpoint(out.checkpoint_path)
     envs.close()
     return out.finish(state, interrupted, agent, obs_rms, device)  # the summary line, then evaluation
 
@@ -415,6 +428,8 @@ def check_args(args: Args) -> None:
         (args.ent_coef >= 0 and args.vf_coef >= 0, "--ent-coef and --vf-coef must be >= 0"),
         (args.target_kl is None or args.target_kl > 0, f"--target-kl must be > 0 (or left out), got {args.target_kl}"),
         (args.save_every >= 0, f"--save-every must be >= 0 (0: only at the end), got {args.save_every}"),
+        (args.eval_every >= 0, f"--eval-every must be >= 0 (0: never), got {args.eval_every}"),
+        (args.eval_every == 0 or args.eval_episodes > 0, "--eval-every needs --eval-episodes >= 1"),
         (args.eval_episodes >= 0 and all(h > 0 for h in args.hidden_sizes),
          "--eval-episodes must be >= 0 and every --hidden-sizes entry > 0"),
         (batch_size % args.num_minibatches == 0, f"--num-envs * --num-steps = {batch_size} is not divisible by "
@@ -544,6 +559,9 @@ class LoopState:
     num_episodes: int = 0
     solved: bool = False
     recent_returns: list[float] = field(default_factory=list)  # the last `target_window` episodes' returns
+    eval_return: float = math.nan  # the last --eval-every evaluation's mean return
+    best_return: float = -math.inf  # --save-best: the score of the policy in agent_best.pt, and its step
+    best_step: int = -1
 
 
 class RunOutput:
@@ -554,6 +572,11 @@ class RunOutput:
         name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.run_dir = os.path.dirname(os.path.abspath(resume[0])) if resume else os.path.join(args.log_dir, name)
         self.checkpoint_path = os.path.join(self.run_dir, "agent.pt")
+        self.best_path = os.path.join(self.run_dir, "agent_best.pt")
+        if resume is not None and os.path.exists(self.best_path):  # written after the checkpoint resumed from?
+            best = torch.load(self.best_path, map_location="cpu", weights_only=True)["loop"]
+            if best.get("best_return", -math.inf) > state.best_return:
+                state.best_return, state.best_step = best["best_return"], best["best_step"]
         try:
             os.makedirs(self.run_dir, exist_ok=True)
         except OSError as e:
@@ -647,6 +670,26 @@ class RunOutput:
         if time.time() - self.events[0][1] >= 1.0:
             self.flush()
 
+    def evaluate_now(self, agent, obs_rms, device, step: int) -> float:
+        """--eval-every: the deterministic policy's mean return on the final evaluation's episodes, logged."""
+        args = self.args
+        returns = evaluate(agent, args.env, args.eval_episodes, args.seed + 10_000, device, None, obs_rms)
+        self.events.append((step, time.time(), {"eval/mean_return": float(returns.mean())}))
+        return float(returns.mean())
+
+    def new_best(self, state: LoopState) -> bool:
+        """--save-best: does this iteration set a record (for the last `target_window` training episodes' mean
+        return, or the evaluation's on the iterations that ran one)? If so, it is recorded in `state`."""
+        if self.args.eval_every:
+            score = state.eval_return if state.iteration % self.args.eval_every == 0 and not state.solved else math.nan
+        else:
+            full = len(state.recent_returns) == self.args.target_window
+            score = float(np.mean(state.recent_returns)) if full else math.nan
+        if not score > state.best_return:  # NaN (nothing to score) is no record either
+            return False
+        state.best_return, state.best_step = score, state.global_step
+        return True
+
     def diverged(self, error: FloatingPointError, state: LoopState) -> None:
         """A non-finite loss or gradient: say where, keep what was logged (it shows how), exit 1."""
         path = self.checkpoint_path
@@ -670,8 +713,16 @@ class RunOutput:
                   f"continue with --resume {self.checkpoint_path}")  # fmt: skip
         self.csv_file.close()
         status = "solved" if state.solved else ("not solved" if self.args.target_return is not None else "done")
+        best = ""
+        if self.args.save_best:
+            score = "eval return" if self.args.eval_every else f"R{self.args.target_window}"
+            best = (
+                f"; best {score} {state.best_return:.2f} at step {state.best_step:,} in {self.best_path}"
+                if state.best_step >= 0
+                else f"; no {score} to pick a best policy by, agent_best.pt not written"
+            )
         print(f"{state.num_episodes} episodes, R{self.args.target_window} {r_window:.2f}, {state.global_step:,} steps, "
-              f"{wall:.1f} s, {'interrupted' if interrupted else status}; logs in {self.run_dir}")  # fmt: skip
+              f"{wall:.1f} s, {'interrupted' if interrupted else status}{best}; logs in {self.run_dir}")  # fmt: skip
         result = {"run_dir": self.run_dir, "global_step": state.global_step, "solved": state.solved,
                   "episodes": state.num_episodes, "agent": agent, "obs_rms": obs_rms}  # fmt: skip
         if self.args.eval_episodes > 0 and not interrupted:
@@ -727,7 +778,7 @@ def restore_run(contents: dict, envs, agent, optimizer, obs_rms, generator: torc
     np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
     random.setstate(rng["python"])
     loop = {k: v.numpy().copy() if isinstance(v, torch.Tensor) else v for k, v in loop.items()}
-    return LoopState(**{f.name: loop[f.name] for f in dataclasses.fields(LoopState)})
+    return LoopState(**{f.name: loop[f.name] for f in dataclasses.fields(LoopState) if f.name in loop})
 
 
 def mujoco_arrays(data) -> dict:

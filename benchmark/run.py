@@ -267,9 +267,89 @@ def markdown(summary: dict, suite_name: str, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(summary: dict, out_dir: str, out_dir_name: str) -> list[str]:
-    """20-episode mean return against episodes and against env steps: a line per experiment, a band of
-    +- one std over seeds. One figure per env."""
+def held_curves(name: str, runs: int, out_dir: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each seed's (global_step, R20) per episode."""
+    curves = []
+    for seed in range(1, runs + 1):
+        ep = load_episodes(os.path.join(out_dir, "episodes", f"{name}__{seed}.csv"))
+        curves.append((ep["global_step"], rolling_mean(ep["return"], 20)))
+    return curves
+
+
+def mean_band(curves: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std over seeds at each of n points, a run that ended (solved, or out of budget) held at its
+    last value: a mean over whichever seeds are left would end following the slowest one."""
+    grid = np.array([np.concatenate([c, np.full(n - len(c), c[-1])]) for c in curves])
+    return grid.mean(0), grid.std(0)
+
+
+def plot_env(ax_ep, ax_steps, summary: dict, names: list[str], out_dir: str) -> None:
+    """R20 against episodes and against env steps, a line per experiment, a band of +- one std over seeds."""
+    for name in names:
+        curves = held_curves(name, len(summary[name]["runs"]), out_dir)
+        n = max(len(r) for _, r in curves)
+        m, sd = mean_band([r for _, r in curves], n)
+        (line,) = ax_ep.plot(np.arange(1, n + 1), m, label=name, lw=1.2)
+        ax_ep.fill_between(np.arange(1, n + 1), m - sd, m + sd, color=line.get_color(), alpha=0.2)
+        xs = np.linspace(0, max(st[-1] for st, _ in curves), 300)
+        vals = [np.interp(xs, st, r) for st, r in curves]  # np.interp holds each run at its ends
+        m, sd = np.mean(vals, 0), np.std(vals, 0)
+        ax_steps.plot(xs, m, color=line.get_color(), lw=1.2)
+        ax_steps.fill_between(xs, m - sd, m + sd, color=line.get_color(), alpha=0.2)
+    for ax, xl in ((ax_ep, "episode"), (ax_steps, "env steps")):
+        ax.set_xlabel(xl)
+        ax.set_ylabel("mean return, last 20 episodes")
+        ax.grid(alpha=0.3)
+    ax_ep.legend(fontsize=7)
+
+
+def plot_solve_grid(summary: dict, names: list[str], out_dir: str, env: str, suite_name: str, plt):
+    """Many configurations with a target: episodes to solve per configuration (a dot per seed, the mean, and the
+    report's own number where it has one), then one small panel of curves per configuration."""
+    cols = 4
+    rows = 1 + math.ceil(len(names) / cols)
+    fig = plt.figure(figsize=(4 * cols, 3.2 * rows))
+    grid = fig.add_gridspec(rows, cols)
+    ax = fig.add_subplot(grid[0, :])
+    for i, name in enumerate(names):
+        eps = np.array([r["episodes_to_target"] for r in summary[name]["runs"]])
+        solved = eps[~np.isnan(eps)]
+        ax.scatter(np.full(len(solved), i) + np.linspace(-0.15, 0.15, len(solved)), solved, s=14, color="C0",
+                   alpha=0.7, label="a seed" if i == 0 else None)  # fmt: skip
+        if len(solved):
+            ax.scatter([i], [solved.mean()], marker="_", s=400, color="C0", label="mean" if i == 0 else None)
+        if summary[name]["report"]:
+            ax.scatter([i], [summary[name]["report"]["episodes"]], marker="x", s=60, color="C3",
+                       label="the report" if i == 0 else None)  # fmt: skip
+        if len(solved) < len(eps):
+            ax.annotate(f"{len(eps) - len(solved)} never", (i, ax.get_ylim()[1]), ha="center", fontsize=7)
+    ax.set_xticks(range(len(names)), [n.replace(f"{env.split('-')[0].lower()}_", "") for n in names], rotation=20,
+                  ha="right", fontsize=7)  # fmt: skip
+    ax.set_yscale("log")  # the report's numbers reach 10x ours
+    ax.set_ylabel(f"episodes to R20 {summary[names[0]]['target']:g}")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    n = max(len(r) for name in names for _, r in held_curves(name, len(summary[name]["runs"]), out_dir))
+    for i, name in enumerate(names):
+        sub = fig.add_subplot(grid[1 + i // cols, i % cols])
+        curves = [r for _, r in held_curves(name, len(summary[name]["runs"]), out_dir)]
+        for r in curves:
+            sub.plot(np.arange(1, len(r) + 1), r, color="0.6", lw=0.6)
+        m, _ = mean_band(curves, n)
+        sub.plot(np.arange(1, n + 1), m, color="C0", lw=1.4)
+        sub.set_title(name, fontsize=8)
+        sub.set_xlim(0, n)
+        sub.tick_params(labelsize=7)
+        sub.grid(alpha=0.3)
+    fig.suptitle(f"{env}: {suite_name} suite. Top: episodes to the target; below: R20 per seed (grey) and their "
+                 "mean (blue), a solved run held at its last value")  # fmt: skip
+    fig.tight_layout()
+    return fig
+
+
+def plot(summary: dict, out_dir: str, suite_name: str) -> list[str]:
+    """One figure per env: with more than three configurations that stop at a target, episodes to solve and
+    small multiples of the curves; otherwise R20 against episodes and env steps, mean +- std over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -277,39 +357,14 @@ def plot(summary: dict, out_dir: str, out_dir_name: str) -> list[str]:
 
     paths = []
     for env in sorted({s["env"] for s in summary.values()}):
-        fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
-        for name, s in summary.items():
-            if s["env"] != env:
-                continue
-            curves = []
-            for seed in range(1, len(s["runs"]) + 1):
-                ep = load_episodes(os.path.join(out_dir, "episodes", f"{name}__{seed}.csv"))
-                curves.append((ep["global_step"], rolling_mean(ep["return"], 20)))
-            # by episode: runs stop at different counts; average over the runs still going
-            n = max(len(c[1]) for c in curves)
-            grid = np.full((len(curves), n), np.nan)
-            for i, (_, r) in enumerate(curves):
-                grid[i, : len(r)] = r
-            x = np.arange(1, n + 1)
-            m, sd = np.nanmean(grid, 0), np.nanstd(grid, 0)
-            (line,) = axes[0].plot(x, m, label=name, lw=1.2)
-            axes[0].fill_between(x, m - sd, m + sd, color=line.get_color(), alpha=0.2)
-            # by env steps: each run's curve held at its last value on a common grid up to its end
-            xs = np.linspace(0, max(c[0][-1] for c in curves), 300)
-            vals = np.full((len(curves), len(xs)), np.nan)
-            for i, (st, r) in enumerate(curves):
-                inside = (xs >= st[0]) & (xs <= st[-1])
-                vals[i, inside] = np.interp(xs[inside], st, r)
-            m, sd = np.nanmean(vals, 0), np.nanstd(vals, 0)
-            axes[1].plot(xs, m, color=line.get_color(), lw=1.2)
-            axes[1].fill_between(xs, m - sd, m + sd, color=line.get_color(), alpha=0.2)
-        for ax, xl in zip(axes, ("episode", "env steps"), strict=True):
-            ax.set_xlabel(xl)
-            ax.set_ylabel("mean return, last 20 episodes")
-            ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=7)
-        fig.suptitle(f"{env}: {out_dir_name} suite (mean ± std over seeds)")
-        fig.tight_layout()
+        names = [name for name, s in summary.items() if s["env"] == env]
+        if len(names) > 3 and all(s["target"] is not None for n, s in summary.items() if n in names):
+            fig = plot_solve_grid(summary, names, out_dir, env, suite_name, plt)
+        else:
+            fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+            plot_env(axes[0], axes[1], summary, names, out_dir)
+            fig.suptitle(f"{env}: {suite_name} suite (mean ± std over seeds; a run that ended held at its last value)")
+            fig.tight_layout()
         path = os.path.join(out_dir, f"{env.replace('/', '_')}.png")
         fig.savefig(path, dpi=110)
         plt.close(fig)

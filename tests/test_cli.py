@@ -16,10 +16,12 @@ from conftest import ROOT, SCRIPTS, run_script
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
 CONTINUOUS_ONLY = {"norm_reward", "init_log_std"}
-# Defaults that differ on purpose: the env and run name, and hyperparameters tuned per action space.
-# Observation normalization helps Pendulum and costs Acrobot a few points of final return (measured), so it is
-# on for continuous control only.
-DEFAULTS_MAY_DIFFER = {"env", "exp_name", "num_steps", "num_minibatches", "learning_rate", "gamma", "norm_obs"}
+# Defaults that differ on purpose: the env and run name, and hyperparameters tuned per action space (measured:
+# benchmark/README.md). Observation normalization helps Pendulum and costs Acrobot a few points of final return,
+# so it is on for continuous control only; the continuous defaults are the MuJoCo preset (one env x 2048 steps,
+# 256x256 ReLU networks), which the discrete envs' short episodes and small networks do not want.
+DEFAULTS_MAY_DIFFER = {"env", "exp_name", "num_envs", "num_steps", "num_minibatches", "learning_rate", "gamma",
+                       "hidden_sizes", "activation", "norm_obs"}  # fmt: skip
 
 
 def args_fields(path: str) -> dict:
