@@ -15,6 +15,9 @@ import torch
 from conftest import ROOT, SCRIPTS, run_script
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
+# Several iterations in a few thousand steps: the continuous defaults take 2048 steps an iteration on 256x256 MLPs.
+SMALL = {"discrete": [], "continuous": ["--num-envs", "2", "--num-steps", "256", "--num-minibatches", "8",
+                                        "--hidden-sizes", "64", "64"]}  # fmt: skip
 CONTINUOUS_ONLY = {"norm_reward", "init_log_std"}
 # Defaults that differ on purpose: the env and run name, and hyperparameters tuned per action space (measured:
 # benchmark/README.md). Observation normalization helps Pendulum and costs Acrobot a few points of final return,
@@ -107,7 +110,10 @@ def read_episodes(run_dir: str) -> list[dict]:
 def test_short_run_writes_tensorboard_and_csv(kind, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    out = run_script(FILES[kind], "--total-timesteps", "2048", "--log-dir", str(tmp_path), "--eval-episodes", "1")
+    shape = ["--num-steps", "512", "--hidden-sizes", "64", "64"] if kind == "continuous" else []  # 4 iterations
+    out = run_script(
+        FILES[kind], "--total-timesteps", "2048", "--log-dir", str(tmp_path), "--eval-episodes", "1", *shape
+    )
     assert out.returncode == 0, out.stderr
     (run_dir,) = glob.glob(str(tmp_path / "*"))
     acc = EventAccumulator(run_dir)
@@ -142,7 +148,7 @@ def test_same_seed_same_episodes(kind, tmp_path):
     runs = []
     for name in ("a", "b"):
         out = run_script(FILES[kind], "--total-timesteps", "3072", "--seed", "7", "--log-dir", str(tmp_path / name),
-                         "--eval-episodes", "0")  # fmt: skip
+                         "--eval-episodes", "0", *SMALL[kind])  # fmt: skip
         assert out.returncode == 0, out.stderr
         (run_dir,) = glob.glob(str(tmp_path / name / "*"))
         runs.append([(r["global_step"], r["return"]) for r in read_episodes(run_dir)])

@@ -20,5 +20,5 @@ def test_cartpole_learns(tmp_path):
 
 def test_pendulum_learns(tmp_path):
     mod = SCRIPTS["continuous"]
-    result = mod.train(mod.Args(total_timesteps=30_720, log_dir=str(tmp_path), eval_episodes=0))
-    assert last_returns(result["run_dir"], 20) > -700
+    result = mod.train(mod.Args(total_timesteps=40_960, log_dir=str(tmp_path), eval_episodes=0))  # 20 iterations
+    assert last_returns(result["run_dir"], 20) > -500  # seed 1 ends at -207

@@ -76,7 +76,9 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
     """A run stopped by SIGINT and continued with --resume writes the same episodes (every CSV row) and ends
     with the same weights, optimizer and normalization statistics as one that never stopped, in the same
     run directory. Holds wherever the signal lands, since the run always stops between iterations."""
+    small = ["--num-envs", "2", "--num-steps", "512", "--num-minibatches", "16", "--hidden-sizes", "64", "64"]
     flags = ["--total-timesteps", "30720", "--save-every", "1", "--eval-episodes", "0"]
+    flags += small if kind == "continuous" else []  # 30 iterations, not the defaults' 15 on 256x256 networks
     full = run_script(FILES[kind], *flags, "--log-dir", str(tmp_path / "full"))
     assert full.returncode == 0, full.stderr
     cmd = [sys.executable, FILES[kind], *flags, "--log-dir", str(tmp_path / "cut")]
