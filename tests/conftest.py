@@ -109,3 +109,22 @@ def update(mod, agent, optimizer, batch, args, generator):
         clip_coef=args.clip_coef, ent_coef=args.ent_coef, vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
         norm_adv=args.norm_adv, clip_vloss=args.clip_vloss, target_kl=args.target_kl,
     )  # fmt: skip
+
+
+IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def missing(reason: str) -> None:
+    """A test's optional dependency (PostgreSQL, Optuna, MuJoCo, the video extra) is not here: skip it on a
+    developer's machine, but fail it in CI (CI=true), where .ci/run installs them all, so a green CI means it ran."""
+    if IN_CI:
+        pytest.fail(f"{reason} (CI=true: a test that needs it must run, not skip)", pytrace=False)
+    pytest.skip(reason)
+
+
+def require_module(name: str):
+    """The module, or `missing` (skip locally, fail in CI)."""
+    try:
+        return __import__(name)
+    except ImportError as e:
+        missing(f"{name} is not installed ({e}); pip install -e '.[dev]'")
