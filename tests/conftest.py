@@ -1,8 +1,10 @@
 """Shared helpers: the two scripts as modules, toy environments that expose the pitfalls, a subprocess runner."""
 
 import os
+import signal
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -95,17 +97,70 @@ def make_agent(mod, envs, args):
     return mod.Agent(obs_dim, int(space.n), args.hidden_sizes, args.activation)
 
 
-def make_optimizer(agent, lr: float = 1e-3):
-    """The optimizer `train` builds (on CPU)."""
-    import torch
+class GrowingEnv(StepIndexEnv):
+    """StepIndexEnv whose n-th episode lasts n steps, so its return is n: recent returns rise episode by episode."""
 
-    return torch.optim.Adam(agent.parameters(), lr, eps=1e-5, fused=True)
+    def __init__(self, continuous: bool = False):
+        super().__init__(length=0, continuous=continuous)
+
+    def reset(self, *, seed=None, options=None):
+        self.length += 1
+        return super().reset(seed=seed, options=options)
 
 
-def update(mod, agent, optimizer, batch, args, generator):
-    """`ppo_update` with the hyperparameters of `args`, as `train` calls it."""
-    return mod.ppo_update(
-        agent, optimizer, batch, generator, epochs=args.update_epochs, num_minibatches=args.num_minibatches,
-        clip_coef=args.clip_coef, ent_coef=args.ent_coef, vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
-        norm_adv=args.norm_adv, clip_vloss=args.clip_vloss, target_kl=args.target_kl,
-    )  # fmt: skip
+class CrashEnv(StepIndexEnv):
+    """StepIndexEnv that never ends an episode and raises on its `crash_at`-th step: a simulator dying mid-run."""
+
+    def __init__(self, crash_at: int, continuous: bool = False):
+        super().__init__(terminate=False, continuous=continuous)
+        self.crash_at, self.steps = crash_at, 0
+
+    def step(self, action):
+        self.steps += 1
+        if self.steps >= self.crash_at:
+            raise RuntimeError(f"the simulator died at step {self.steps}")
+        return super().step(action)
+
+
+gym.register("Growing-v0", entry_point=GrowingEnv)
+gym.register("GrowingCont-v0", entry_point=GrowingEnv, kwargs={"continuous": True})
+gym.register("Crash1000-v0", entry_point=CrashEnv, kwargs={"crash_at": 1000})
+gym.register("Crash1000Cont-v0", entry_point=CrashEnv, kwargs={"crash_at": 1000, "continuous": True})
+
+
+def small_args(mod, **overrides):
+    """Args for a fast run: 2 envs x 32 steps, 2 epochs of 2 minibatches, 16x16 networks, no final evaluation;
+    everything else as given (never the continuous defaults' 2048 steps and 256x256 networks)."""
+    small = {"num_envs": 2, "num_steps": 32, "num_minibatches": 2, "update_epochs": 2, "hidden_sizes": (16, 16),
+             "eval_episodes": 0}  # fmt: skip
+    return mod.Args(**{**small, **overrides})
+
+
+def spy(monkeypatch, mod, name: str, before=None) -> list:
+    """Replace the script's function `name` by a wrapper that runs the real one and records each call
+    (args, kwargs, result): what `train` passes and gets back, seen without a copy of its calls. `before(args,
+    kwargs)`, if given, runs before each call."""
+    real, calls = getattr(mod, name), []
+
+    def wrapper(*args, **kwargs):
+        if before is not None:
+            before(args, kwargs)
+        result = real(*args, **kwargs)
+        calls.append(SimpleNamespace(args=args, kwargs=kwargs, result=result))
+        return result
+
+    monkeypatch.setattr(mod, name, wrapper)
+    return calls
+
+
+def interrupt_at(monkeypatch, mod, iteration: int) -> None:
+    """Send this process SIGINT as the `iteration`-th rollout (counted over all runs) starts, once: the run takes
+    the path Ctrl-C takes, stopping after that iteration with a checkpoint, at a known iteration."""
+    count = [0]
+
+    def before(args, kwargs):
+        count[0] += 1
+        if count[0] == iteration:
+            signal.raise_signal(signal.SIGINT)
+
+    spy(monkeypatch, mod, "collect_rollout", before)

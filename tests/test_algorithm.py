@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import SCRIPTS, make_agent, make_envs, make_optimizer, update
+from conftest import SCRIPTS, make_agent, make_envs, small_args, spy
 
 
 def slow_gae(rewards, values, next_values, terminations, truncations, gamma, lam):
@@ -78,34 +78,32 @@ def rollout_for(mod, args, agent, num_steps):
 
 
 def test_truncated_episode_bootstraps_from_final_observation(mod):
-    """PITFALLS 1: reward 1 forever, time limit 10, gamma 0.9. The true value of every state is 10.
-
-    A critic that already outputs 10 everywhere must get targets of exactly 10 on every row; treating the
-    time limit as a termination would give the last step of each episode a target of 1 instead."""
+    """PITFALLS 1: reward 1 forever, observation = step index, time limit 10, so every episode is truncated with
+    the real final observation 10 while the env resets to 0. With a critic whose values differ across states
+    (V(10) and V(0) far apart) and lambda 0, every row's target is r + gamma * V(next observation), and the next
+    observation is always this one plus 1: on a truncation row, 1 + gamma * V(10), not 1 + gamma * V(0) (the
+    reset observation) nor 1 (the time limit taken for a termination)."""
     env_id = "ForeverTenCont-v0" if mod is SCRIPTS["continuous"] else "ForeverTen-v0"
-    args = make_args(mod, env_id, num_envs=3, gamma=0.9)
-    args.norm_obs = True  # normalized inputs change nothing for a constant critic...
+    args = make_args(mod, env_id, num_envs=3, gamma=0.9, norm_obs=False, hidden_sizes=(16, 16))
     if hasattr(args, "norm_reward"):
-        args.norm_reward = False  # ...but scaled rewards would change the targets
+        args.norm_reward = False  # raw rewards: targets in the env's own units
     envs = make_envs(mod, args)
+    torch.manual_seed(0)
     agent = make_agent(mod, envs, args)
     envs.close()
     with torch.no_grad():
-        agent.critic[-1].weight.zero_()
-        agent.critic[-1].bias.fill_(10.0)
+        agent.critic[-1].weight.mul_(20.0)
+        value = lambda x: agent.value(torch.as_tensor(x, dtype=torch.float32).reshape(-1, 1))  # noqa: E731
+        assert (value([10.0]) - value([0.0])).abs().item() > 1.0  # the two bootstraps are told apart
     rollout = rollout_for(mod, args, agent, num_steps=35)
     assert rollout["truncations"].sum() == 9 and rollout["terminations"].sum() == 0
-    adv, returns = mod.compute_gae(
-        rollout["rewards"],
-        rollout["values"],
-        rollout["next_values"],
-        rollout["terminations"],
-        rollout["truncations"],
-        0.9,
-        0.95,
-    )
-    valid = rollout["valid"]
-    torch.testing.assert_close(returns[valid], torch.full_like(returns[valid], 10.0))
+    _, returns = mod.compute_gae(rollout["rewards"], rollout["values"], rollout["next_values"],
+                                 rollout["terminations"], rollout["truncations"], 0.9, 0.0)  # fmt: skip
+    valid, truncated = rollout["valid"], rollout["truncations"]
+    with torch.no_grad():
+        expected = 1.0 + 0.9 * value(rollout["obs"][..., 0] + 1.0).reshape(returns.shape)
+        torch.testing.assert_close(returns[valid], expected[valid], rtol=0, atol=1e-5)
+        torch.testing.assert_close(returns[truncated], (1.0 + 0.9 * value([10.0])).expand(9), rtol=0, atol=1e-5)
 
 
 def test_autoreset_rows_are_not_training_data(mod):
@@ -126,43 +124,47 @@ def test_autoreset_rows_are_not_training_data(mod):
     assert ends.sum() == 8
 
 
-def test_ratio_is_one_on_first_minibatch(mod):
-    """PITFALLS 6: the update recomputes exactly the log-probability recorded in the rollout, even for
-    continuous actions far outside the bounds (a wide initial std makes many)."""
+def test_ratio_is_one_on_first_minibatch(mod, monkeypatch, tmp_path):
+    """PITFALLS 6: in every update of a real run, the first minibatch's probability ratio, as the script's own
+    ppo_update computes it from the rollout's stored actions and log-probabilities, is exactly 1, even for
+    continuous actions far outside the bounds (a wide initial std makes many); later minibatches move."""
     is_cont = mod is SCRIPTS["continuous"]
-    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4)
+    calls = spy(monkeypatch, mod, "ppo_update")
+    extra = {"init_log_std": 1.0} if is_cont else {}
+    mod.train(small_args(mod, env="Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, num_steps=64,
+                         num_minibatches=4, total_timesteps=1024, log_dir=str(tmp_path), **extra))  # fmt: skip
+    assert len(calls) == 4
     if is_cont:
-        args.init_log_std = 1.0
-    envs = make_envs(mod, args)
-    agent = make_agent(mod, envs, args)
-    envs.close()
-    rollout = rollout_for(mod, args, agent, num_steps=64)
-    batch = mod.flatten_valid(rollout, torch.zeros(64, 4), torch.zeros(64, 4))
-    if is_cont:
-        assert (batch["actions"].abs() > 1).float().mean() > 0.3
-    mb = torch.randperm(batch["obs"].shape[0])[:64]
-    newlogprob, _, _ = agent.evaluate_actions(batch["obs"][mb], batch["actions"][mb])
-    ratio = (newlogprob - batch["logprobs"][mb]).exp()
-    torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-6)
+        assert (calls[0].args[2]["actions"].abs() > 1).float().mean() > 0.3
+    for call in calls:
+        first, *later = call.result["logratios"]
+        torch.testing.assert_close(first.exp(), torch.ones_like(first), rtol=0, atol=1e-6)
+        assert max(logratio.abs().max().item() for logratio in later) > 1e-4
+
+
+def update_with(mod, agent, optimizer, batch, **overrides) -> dict:
+    """The script's ppo_update: 4 epochs of 4 minibatches, the usual coefficients, unless overridden."""
+    kwargs = {"epochs": 4, "num_minibatches": 4, "clip_coef": 0.2, "ent_coef": 0.0, "vf_coef": 0.5,
+              "max_grad_norm": 0.5, "norm_adv": True, "clip_vloss": False, "target_kl": None, **overrides}  # fmt: skip
+    return mod.ppo_update(agent, optimizer, batch, torch.Generator().manual_seed(0), **kwargs)
 
 
 def test_target_kl_stops_after_one_gradient_step(mod):
     """PITFALLS 7: with a tiny target_kl the first step moves the policy, the second minibatch sees KL > target
     and the whole update (all epochs) stops."""
     is_cont = mod is SCRIPTS["continuous"]
-    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, target_kl=1e-9)
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, hidden_sizes=(16, 16))
     envs = make_envs(mod, args)
     agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=64)
     advantages = torch.randn(64, 4)
     batch = mod.flatten_valid(rollout, advantages, advantages)
-    optimizer = make_optimizer(agent)
-    stats = update(mod, agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+    optimizer = torch.optim.Adam(agent.parameters(), 1e-3, eps=1e-5)
+    stats = update_with(mod, agent, optimizer, batch, target_kl=1e-9)
     assert stats["grad_steps"] == 1
-    args.target_kl = None
-    stats = update(mod, agent, optimizer, batch, args, torch.Generator().manual_seed(0))
-    assert stats["grad_steps"] == args.update_epochs * args.num_minibatches
+    stats = update_with(mod, agent, optimizer, batch, target_kl=None)
+    assert stats["grad_steps"] == 4 * 4  # every step of 4 epochs of 4 minibatches
 
 
 def test_rollout_tensors_are_float32(mod):
@@ -182,61 +184,62 @@ def test_overflowing_loss_term_stops_before_the_step(mod):
     it out of the backward pass; the loss is 0 * inf = NaN) must stop the update with the term named, before
     any parameter moves."""
     is_cont = mod is SCRIPTS["continuous"]
-    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, vf_coef=0.0)
+    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=4, hidden_sizes=(16, 16))
     envs = make_envs(mod, args)
     agent = make_agent(mod, envs, args)
     envs.close()
     rollout = rollout_for(mod, args, agent, num_steps=64)
     batch = mod.flatten_valid(rollout, torch.randn(64, 4), torch.full((64, 4), 3e19))
     before = [p.detach().clone() for p in agent.parameters()]
-    optimizer = make_optimizer(agent)
+    optimizer = torch.optim.Adam(agent.parameters(), 1e-3, eps=1e-5)
     with pytest.raises(FloatingPointError, match="non-finite value_loss"):
-        update(mod, agent, optimizer, batch, args, torch.Generator().manual_seed(0))
+        update_with(mod, agent, optimizer, batch, vf_coef=0.0)
     assert all(torch.equal(b, p) for b, p in zip(before, agent.parameters(), strict=True))
 
 
-def test_optimizer_state_round_trip_carries_on_bit_for_bit(mod, tmp_path):
-    """What --resume does with the optimizer: the fused Adam and gradient clipping `train` uses, its state_dict
-    saved with torch.save and loaded with weights_only=True into a fresh optimizer over a copy of the agent,
-    go on exactly as the original: 60 steps with a changing learning rate, clipping on most of them."""
+def test_optimizer_state_round_trip_carries_on_bit_for_bit(mod, monkeypatch, tmp_path):
+    """What --resume does with the optimizer, through the scripts' own functions: a short run's final checkpoint
+    (save_checkpoint, as train calls it), put back with restore_run into a fresh agent, a fresh default Adam and
+    a fresh generator, goes on exactly as the run's own objects: 20 more ppo_update calls on the run's last
+    batch, with the keyword arguments train passed, a changing learning rate and a gradient norm clipped on
+    every step (--max-grad-norm 0.01): same losses, weights and Adam moments, bit for bit."""
     is_cont = mod is SCRIPTS["continuous"]
-    args = make_args(mod, "Pendulum-v1" if is_cont else "CartPole-v1", num_envs=2)
-    envs = make_envs(mod, args)
-    torch.manual_seed(0)
-    agents = [make_agent(mod, envs, args), None]
+    calls = spy(monkeypatch, mod, "ppo_update")
+    args = small_args(mod, env="Pendulum-v1" if is_cont else "CartPole-v1", total_timesteps=512, max_grad_norm=0.01,
+                      save_model=True, log_dir=str(tmp_path))  # fmt: skip
+    result = mod.train(args)
+    agent, optimizer, batch, generator = calls[-1].args  # the run's own objects, as its last update left them
+    kwargs = calls[-1].kwargs
+    path = f"{result['run_dir']}/agent.pt"
+    contents, saved = mod.load_checkpoint(path, "--resume")
+    envs = make_envs(mod, saved)
+    envs.reset(seed=saved.seed)  # as train does before restore_run: the envs' RNGs exist to be overwritten
+    fresh = [make_agent(mod, envs, saved), None, torch.Generator()]
+    fresh[1] = torch.optim.Adam(fresh[0].parameters())  # lr, eps and fused come from the checkpoint
+    stats = [mod.RunningMeanStd(envs.single_observation_space.shape) if saved.norm_obs else None]
+    if is_cont:
+        stats.append(mod.RewardScaler(saved.num_envs, saved.gamma) if saved.norm_reward else None)
+    state = mod.restore_run(contents, envs, fresh[0], fresh[1], *stats, fresh[2])
     envs.close()
-    optimizers = [make_optimizer(agents[0]), None]
-    obs = torch.randn(256, agents[0].critic[0].in_features)
-    actions = torch.randn(256, agents[0].actor[-1].out_features) if is_cont else torch.randint(0, 2, (256,))
-    clipped = 0
-    for step in range(60):
-        if step == 30:  # the copy takes over from what a checkpoint holds
-            torch.save({"agent": agents[0].state_dict(), "optimizer": optimizers[0].state_dict()}, tmp_path / "c.pt")
-            saved = torch.load(tmp_path / "c.pt", weights_only=True)
-            envs = make_envs(mod, args)
-            agents[1] = make_agent(mod, envs, args)
-            envs.close()
-            agents[1].load_state_dict(saved["agent"])
-            optimizers[1] = make_optimizer(agents[1])
-            optimizers[1].load_state_dict(saved["optimizer"])
-        max_norm, norms = (1e6 if step % 3 == 0 else 0.5), []
-        for agent, opt in zip(agents, optimizers, strict=True):
-            if opt is None:
-                continue
-            opt.param_groups[0]["lr"] = 1e-3 * (1 - step / 60)
-            logp, entropy, value = agent.evaluate_actions(obs[step:], actions[step:])
-            loss = (value - 3.0).pow(2).mean() - logp.mean() * (step % 7) - entropy.mean()
-            opt.zero_grad()
-            loss.backward()
-            norms.append(torch.nn.utils.clip_grad_norm_(list(agent.parameters()), max_norm))
-            opt.step()
-        assert all(torch.equal(norms[0], n) for n in norms[1:]), step
-        clipped += bool(norms[0] > max_norm)
-    assert clipped == 40  # every step but each third
-    for a, b in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
+    assert state.global_step == result["global_step"] == 512
+    params = lambda a: [p.detach().clone() for p in a.parameters()]  # noqa: E731
+    start, norms, clip = params(agent), [], torch.nn.utils.clip_grad_norm_
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda *a, **k: norms.append(clip(*a, **k)) or norms[-1])
+    for step in range(20):
+        losses = []
+        for a, opt, gen in ((agent, optimizer, generator), fresh):
+            opt.param_groups[0]["lr"] = 1e-3 * (1 - step / 20)
+            out = mod.ppo_update(a, opt, batch, gen, **kwargs)
+            losses.append([out[k].item() for k in ("policy_loss", "value_loss", "entropy")])
+        assert losses[0] == losses[1], step
+    assert len(norms) == 2 * 20 * kwargs["epochs"] * kwargs["num_minibatches"] and min(norms) > 0.01  # all clipped
+    assert not all(torch.equal(a, b) for a, b in zip(start, agent.parameters(), strict=True))  # it moved
+    for a, b in zip(agent.parameters(), fresh[0].parameters(), strict=True):
         assert torch.equal(a, b)
-    for a, b in zip(optimizers[0].state.values(), optimizers[1].state.values(), strict=True):
+    for a, b in zip(optimizer.state.values(), fresh[1].state.values(), strict=True):
         assert all(torch.equal(a[k], b[k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    hyper = lambda opt: {k: v for k, v in opt.param_groups[0].items() if k != "params"}  # noqa: E731
+    assert hyper(optimizer) == hyper(fresh[1]) and hyper(fresh[1])["eps"] == 1e-5 and hyper(fresh[1])["fused"]
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
@@ -253,7 +256,7 @@ def test_continuous_actor_as_function_matches_the_module(activation):
     obs = torch.randn(256, agent.actor[0].in_features) * 3
     for rows in (1, 4, 256):
         assert torch.equal(actor(obs[:rows]), agent.actor(obs[:rows]))
-    optimizer = make_optimizer(agent, lr=0.1)
+    optimizer = torch.optim.Adam(agent.parameters(), 0.1, eps=1e-5)
     before = actor(obs).detach().clone()
     (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
     optimizer.step()
@@ -288,7 +291,7 @@ def test_discrete_actor_as_numpy_matches_the_module(activation):
         return out
 
     before = check(mod.as_numpy(agent.actor)).copy()
-    optimizer = make_optimizer(agent, lr=0.1)
+    optimizer = torch.optim.Adam(agent.parameters(), 0.1, eps=1e-5)
     (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
     optimizer.step()
     assert np.abs(check(mod.as_numpy(agent.actor)) - before).max() > 1e-2

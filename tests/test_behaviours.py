@@ -1,0 +1,267 @@
+"""What the flags' help and the README promise, each checked against the scripts' own functions or the scripts run
+as a user runs them: the learning-rate schedule, value clipping, the entropy bonus, --target-return, evaluation
+with the saved statistics, the reward scaler's reset rows, videos."""
+
+import dataclasses
+import glob
+import math
+import os
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, SCRIPTS, interrupt_at, run_script, small_args, spy
+
+FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
+CONTINUOUS = SCRIPTS["continuous"]
+
+
+def env_for(mod, discrete: str, continuous: str) -> str:
+    return continuous if mod is CONTINUOUS else discrete
+
+
+def lr_spy(monkeypatch, mod) -> list[float]:
+    """The learning rate in the optimizer's param_groups as each iteration's update starts."""
+    lrs = []
+    spy(monkeypatch, mod, "ppo_update", before=lambda args, kwargs: lrs.append(args[1].param_groups[0]["lr"]))
+    return lrs
+
+
+def test_anneal_lr_follows_the_linear_schedule_also_when_resumed(mod, monkeypatch, tmp_path):
+    """--anneal-lr: iteration i of N updates with lr * (1 - (i - 1) / N); a run stopped by SIGINT after iteration 4
+    and resumed from its checkpoint goes on with iteration 5's rate, not the first one's."""
+    args = small_args(mod, env=env_for(mod, "CartPole-v1", "Pendulum-v1"), total_timesteps=640, learning_rate=1e-3,
+                      log_dir=str(tmp_path / "full"))  # fmt: skip
+    expected = [1e-3 * (1 - (i - 1) / 10) for i in range(1, 11)]  # 640 steps / (2 x 32) = 10 iterations
+    lrs = lr_spy(monkeypatch, mod)
+    mod.train(args)
+    assert lrs == pytest.approx(expected, rel=1e-12, abs=0)
+    lrs.clear()
+    interrupt_at(monkeypatch, mod, 4)
+    result = mod.train(dataclasses.replace(args, log_dir=str(tmp_path / "cut")))
+    assert result["global_step"] == 4 * 64 and lrs == pytest.approx(expected[:4], rel=1e-12, abs=0)
+    path = os.path.join(result["run_dir"], "agent.pt")
+    contents, saved = mod.load_checkpoint(path, "--resume")
+    lrs.clear()
+    assert mod.train(saved, resume=(path, contents))["global_step"] == 640
+    assert lrs == pytest.approx(expected[4:], rel=1e-12, abs=0)
+
+
+def test_no_anneal_lr_keeps_the_rate_constant(mod, monkeypatch, tmp_path):
+    lrs = lr_spy(monkeypatch, mod)
+    mod.train(small_args(mod, env=env_for(mod, "CartPole-v1", "Pendulum-v1"), total_timesteps=384,
+                         learning_rate=7e-4, anneal_lr=False, log_dir=str(tmp_path)))  # fmt: skip
+    assert lrs == [7e-4] * 6
+
+
+def crafted_batch(mod, values, returns, num_actions: int = 2, seed: int = 0):
+    """An agent (3 inputs, one hidden layer of 8) and a batch of len(values) rows for it: random observations and
+    actions with the agent's own log-probabilities (ratio 1), zero advantages, the given old values and returns."""
+    torch.manual_seed(seed)
+    if mod is CONTINUOUS:
+        agent = mod.Agent(3, num_actions, (8,), "tanh", -0.5)
+    else:
+        agent = mod.Agent(3, num_actions, (8,), "tanh")
+    n = len(values)
+    obs = torch.randn(n, 3)
+    actions = torch.randn(n, num_actions) if mod is CONTINUOUS else torch.randint(0, num_actions, (n,))
+    with torch.no_grad():
+        logprobs, _, _ = agent.evaluate_actions(obs, actions)
+    batch = {"obs": obs, "actions": actions, "logprobs": logprobs, "values": torch.tensor(values),
+             "advantages": torch.zeros(n), "returns": torch.tensor(returns)}  # fmt: skip
+    return agent, batch
+
+
+def one_step(mod, agent, batch, lr: float = 0.0, **overrides) -> dict:
+    """One plain gradient step (SGD: the parameters move by exactly -lr * gradient) of the script's ppo_update on
+    the whole batch, no gradient clipping; returns its result (the losses are those of that step, before it)."""
+    kwargs = {"epochs": 1, "num_minibatches": 1, "clip_coef": 0.2, "ent_coef": 0.0, "vf_coef": 0.5,
+              "max_grad_norm": 1e9, "norm_adv": False, "clip_vloss": False, "target_kl": None, **overrides}  # fmt: skip
+    optimizer = torch.optim.SGD(agent.parameters(), lr=lr)
+    return mod.ppo_update(agent, optimizer, batch, torch.Generator().manual_seed(0), **kwargs)
+
+
+def test_clip_vloss_takes_the_larger_of_the_clipped_and_unclipped_errors(mod):
+    """A critic that outputs 0 everywhere, four rows of (old value, return), clip 0.2. Unclipped squared errors
+    1, 4, 1, 9; the clipped prediction (the old value moved at most 0.2 toward 0) gives 1.69, 2.89, 1, 4.84.
+    --clip-vloss: 0.5 * mean(max) = 0.5 * 3.9225 (the min, or the clipped error alone, would give 2.4325 or
+    2.605); without it: 0.5 * mean(unclipped) = 0.5 * 3.75."""
+    agent, batch = crafted_batch(mod, values=[0.5, 0.5, -0.1, -1.0], returns=[-1.0, 2.0, 1.0, -3.0])
+    with torch.no_grad():
+        agent.critic[-1].weight.zero_()
+        agent.critic[-1].bias.zero_()
+    assert torch.equal(agent.value(batch["obs"]), torch.zeros(4))
+    clipped = one_step(mod, agent, batch, clip_vloss=True)["value_loss"].item()
+    assert clipped == pytest.approx(0.5 * (1.69 + 4 + 1 + 9) / 4, rel=1e-6)
+    unclipped = one_step(mod, agent, batch, clip_vloss=False)["value_loss"].item()
+    assert unclipped == pytest.approx(0.5 * (1 + 4 + 1 + 9) / 4, rel=1e-6)
+
+
+def test_ent_coef_adds_the_entropy_bonus_with_its_sign_and_weight(mod):
+    """loss = policy_loss + vf_coef * value_loss - ent_coef * entropy. With zero advantages the policy loss has no
+    gradient, so one SGD step of rate 1 moves the policy by exactly ent_coef * d(entropy)/d(parameter), uphill.
+    Continuous: entropy = sum(0.5 + 0.5 log 2 pi + log_std), so each log-std rises by ent_coef and the mean
+    network stays put. Discrete: constant logits b (zero last-layer weights), so the bias moves by
+    ent_coef * dH/db_k = -ent_coef * p_k (log p_k + H). ent_coef 0: the entropy is logged, nothing moves."""
+    c = 0.03
+    agent, batch = crafted_batch(mod, values=[0.0] * 16, returns=[0.0] * 16, num_actions=3)
+    if mod is CONTINUOUS:
+        log_std = agent.actor_logstd.detach().clone()
+        mean_net = [p.detach().clone() for p in agent.actor.parameters()]
+        stats = one_step(mod, agent, batch, lr=1.0, ent_coef=c)
+        assert stats["entropy"].item() == pytest.approx((0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum().item())
+        torch.testing.assert_close(agent.actor_logstd.detach(), log_std + c, rtol=0, atol=1e-6)
+        assert all(torch.equal(a, b) for a, b in zip(mean_net, agent.actor.parameters(), strict=True))
+        one_step(mod, agent, batch, lr=1.0, ent_coef=0.0)
+        torch.testing.assert_close(agent.actor_logstd.detach(), log_std + c, rtol=0, atol=1e-6)
+        return
+    logits = torch.tensor([0.0, 1.0, 2.0])
+    with torch.no_grad():
+        agent.actor[-1].weight.zero_()
+        agent.actor[-1].bias.copy_(logits)
+    p = torch.softmax(logits, 0)
+    entropy = -(p * p.log()).sum()
+    stats = one_step(mod, agent, batch, lr=1.0, ent_coef=c)
+    assert stats["entropy"].item() == pytest.approx(entropy.item())
+    torch.testing.assert_close(agent.actor[-1].bias.detach(), logits - c * p * (p.log() + entropy), rtol=0, atol=1e-6)
+    bias = agent.actor[-1].bias.detach().clone()
+    one_step(mod, agent, batch, lr=1.0, ent_coef=0.0)
+    torch.testing.assert_close(agent.actor[-1].bias.detach(), bias, rtol=0, atol=1e-7)
+
+
+def test_target_return_stops_at_the_episode_that_reached_it(mod, tmp_path, capsys):
+    """Growing-v0: 2 envs in lockstep, the n-th episode of each lasts n steps (return n). R3 first reaches 4 at the
+    9th episode (returns 1, 1, 2, 2, 3, 3, 4, 4, 5: the last three average 4.33), env 0's fifth, which ends on
+    the third step of the third rollout (8 steps each), global step 2 x (16 + 3) = 38. Env 1's fifth episode
+    ends on the same step and the rollout goes on for 5 more steps: neither is part of the run."""
+    args = small_args(mod, env=env_for(mod, "Growing-v0", "GrowingCont-v0"), num_steps=8, vectorization="sync",
+                      total_timesteps=1600, target_return=4.0, target_window=3, log_dir=str(tmp_path))  # fmt: skip
+    result = mod.train(args)
+    assert result["solved"] and result["global_step"] == 38 and result["episodes"] == 9
+    with open(os.path.join(result["run_dir"], "episodes.csv")) as f:
+        rows = [line.split(",") for line in f.read().splitlines()[1:]]
+    assert [float(r[2]) for r in rows] == [1, 1, 2, 2, 3, 3, 4, 4, 5]
+    assert rows[-1][:2] == ["38", "0"]
+    returns = [float(r[2]) for r in rows]
+    first = next(i for i in range(2, len(returns)) if np.mean(returns[i - 2 : i + 1]) >= 4.0)
+    assert first == len(rows) - 1  # the last row is the first episode at which R3 reached the target
+    summary = capsys.readouterr().out.strip().splitlines()[-1]
+    assert summary.startswith("9 episodes, R3 4.33, 38 steps, ") and ", solved; logs in " in summary
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_eval_checkpoint_uses_the_saved_observation_statistics(kind, tmp_path):
+    """--eval-checkpoint plays with the observation statistics in the checkpoint (the discrete script with
+    --norm-obs): its mean and std of the return are those of evaluate() on the trained agent with those
+    statistics, and differ from an evaluation without them (or with fresh ones)."""
+    mod = SCRIPTS[kind]
+    env = env_for(mod, "CartPole-v1", "Pendulum-v1")
+    result = mod.train(small_args(mod, env=env, total_timesteps=1024, norm_obs=True, save_model=True,
+                                  log_dir=str(tmp_path)))  # fmt: skip
+    path = os.path.join(result["run_dir"], "agent.pt")
+    saved = mod.load_rms(mod.RunningMeanStd(), torch.load(path, weights_only=True)["obs_rms"])
+    assert np.array_equal(saved.mean, result["obs_rms"].mean) and saved.count > 1000
+
+    def line(obs_rms) -> str:
+        returns = mod.evaluate(result["agent"], env, 4, 1, torch.device("cpu"), None, obs_rms)  # seed 1: --seed's
+        return f"{env}: 4 episodes, return {returns.mean():.2f} +- {returns.std():.2f}"
+
+    expected = line(saved)
+    assert expected != line(None) and expected != line(mod.RunningMeanStd(saved.mean.shape))  # the check has teeth
+    out = run_script(FILES[kind], "--eval-checkpoint", path, "--eval-episodes", "4")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == expected
+
+
+def test_reward_scaler_statistics_leave_reset_rows_out():
+    """The running std that scales rewards is that of the discounted returns of real steps only: a reset row
+    (marked invalid; reward 0, its return just zeroed) adds nothing, by hand and through a rollout."""
+    mod, gamma = CONTINUOUS, 0.5
+    scaler = mod.RewardScaler(num_envs=2, gamma=gamma)
+    steps = [  # (rewards, valid, done) for 2 envs: env 1 ends an episode on step 1, step 2 is its reset row
+        ([1.0, 2.0], [True, True], [False, True]),
+        ([1.0, 0.0], [True, False], [False, False]),
+        ([1.0, 4.0], [True, True], [False, False]),
+    ]
+    for rewards, valid, done in steps:
+        scaler(np.array(rewards), np.array(valid), np.array(done))
+    counted = np.array([1.0, 2.0, 1.5, 1.75, 4.0])  # env 0: 1, 1.5, 1.75; env 1: 2 (then reset), 4
+    assert scaler.rms.count == pytest.approx(len(counted) + 1e-4)
+    assert scaler.rms.mean == pytest.approx(counted.mean(), rel=1e-4)
+    assert scaler.rms.var == pytest.approx(counted.var(), rel=1e-4)
+
+    # A rollout on StepIndexCont-v0 (reward 1, episodes of 5 steps, observation = step index i, so the return
+    # after the step is 1 + gamma + ... + gamma^i): the statistics hold exactly the valid rows' returns.
+    envs = mod.make_envs("StepIndexCont-v0", 3, "sync")
+    agent = mod.Agent(1, 1, (8,), "tanh", 0.0)
+    scaler = mod.RewardScaler(num_envs=3, gamma=gamma)
+    obs, _ = envs.reset(seed=0)
+    rollout, _, _ = mod.collect_rollout(envs, agent, mod.as_function(agent.actor), obs, np.zeros(3, dtype=bool), 23,
+                                        torch.device("cpu"), None, scaler)  # fmt: skip
+    envs.close()
+    valid = rollout["valid"].numpy()
+    assert (~valid).sum() == 9  # rows 5, 11 and 17 of each env: reset rows to leave out
+    index = rollout["obs"][..., 0].numpy()[valid]
+    returns = (1 - gamma ** (index + 1)) / (1 - gamma)
+    assert scaler.rms.count == pytest.approx(valid.sum() + 1e-4)
+    assert scaler.rms.mean == pytest.approx(returns.mean(), rel=1e-4)
+    assert scaler.rms.var == pytest.approx(returns.var(), rel=1e-3)
+
+
+def video_files(run_dir: str) -> list[str]:
+    return sorted(glob.glob(os.path.join(run_dir, "videos", "**", "*.mp4"), recursive=True))
+
+
+def assert_playable(path: str, min_frames: int) -> None:
+    """A real mp4: an ISO media file ('ftyp' box) that ffmpeg decodes into at least `min_frames` RGB frames."""
+    import imageio.v2 as imageio
+
+    with open(path, "rb") as f:
+        assert f.read(12)[4:8] == b"ftyp", path
+    reader = imageio.get_reader(path, "ffmpeg")
+    frames = [frame for frame in reader]
+    reader.close()
+    assert len(frames) >= min_frames and frames[0].ndim == 3 and frames[0].shape[2] == 3 and frames[0].std() > 0
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_capture_video_writes_a_playable_mp4(kind, tmp_path):
+    """--capture-video: the evaluation after training and --eval-checkpoint each write an mp4 of the episode, in
+    the run's videos/ folder (the checkpoint's evaluation in a folder of its own)."""
+    pytest.importorskip("moviepy")
+    mod = SCRIPTS[kind]
+    env = env_for(mod, "CartPole-v1", "Pendulum-v1")
+    result = mod.train(small_args(mod, env=env, total_timesteps=256, save_model=True, capture_video=True,
+                                  eval_episodes=1, log_dir=str(tmp_path)))  # fmt: skip
+    (after_training,) = video_files(result["run_dir"])
+    assert_playable(after_training, 5)
+    out = run_script(FILES[kind], "--eval-checkpoint", os.path.join(result["run_dir"], "agent.pt"),
+                     "--eval-episodes", "1", "--capture-video")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    (evaluated,) = [p for p in video_files(result["run_dir"]) if p != after_training]
+    assert re.search(r"/videos/eval_\d+/", evaluated)
+    assert_playable(evaluated, 5)
+
+
+@pytest.mark.parametrize("missing", ["moviepy", "pygame"])
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_capture_video_without_its_extra_is_refused_in_one_line(kind, missing, tmp_path):
+    """The video extra is moviepy (the encoder) and pygame (classic control's renderer): with either missing (a
+    module of that name that fails to import, first on the path), --capture-video is refused before training,
+    in one line naming the extra, exit 2."""
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / f"{missing}.py").write_text(f'raise ImportError("No module named {missing}")\n')
+    (tmp_path / "runs").mkdir()
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake), os.environ.get("PYTHONPATH", "")])}
+    cmd = [sys.executable, FILES[kind], "--capture-video", "--log-dir", str(tmp_path / "runs")]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    assert lines[0].startswith(f"{FILES[kind]}: error: --capture-video needs the video extra")
+    assert "pip install -e '.[video]'" in lines[0] and os.listdir(tmp_path / "runs") == []
