@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, SCRIPTS, run_script
+from conftest import ROOT, SCRIPTS, interrupt_at, run_script, small_args
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
 
@@ -36,11 +36,48 @@ def test_signal_stops_cleanly_with_a_checkpoint(kind, sig, tmp_path):
 
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
 def test_save_every_writes_checkpoints_during_training(kind, tmp_path):
+    """--save-every 4, 64 steps an iteration, and an env that dies on its 1000th step (iteration 16): what is on
+    disk is the checkpoint written after iteration 12, mid-run (no final one is ever written), and it resumes."""
     mod = SCRIPTS[kind]
-    args = mod.Args(total_timesteps=4096, save_every=1, log_dir=str(tmp_path), eval_episodes=0)
-    result = mod.train(args)
-    state = torch.load(os.path.join(result["run_dir"], "agent.pt"), weights_only=True)
-    assert state["global_step"] == 4096
+    env = "Crash1000Cont-v0" if kind == "continuous" else "Crash1000-v0"
+    args = small_args(mod, env=env, num_envs=1, num_steps=64, total_timesteps=2048, save_every=4,
+                      vectorization="sync", log_dir=str(tmp_path))  # fmt: skip
+    with pytest.raises(RuntimeError, match="died at step 1000"):
+        mod.train(args)
+    (ckpt,) = glob.glob(str(tmp_path / "*" / "agent.pt"))
+    contents, saved = mod.load_checkpoint(ckpt, "--resume")
+    assert contents["global_step"] == 12 * 64 and contents["loop"]["iteration"] == 12
+    assert saved.total_timesteps == 2048 and contents["loop"]["envs"] is not None
+
+
+@pytest.mark.parametrize(
+    "kind,first,second",
+    [("discrete", signal.SIGINT, signal.SIGINT), ("continuous", signal.SIGTERM, signal.SIGTERM)],
+    ids=["discrete-SIGINT-SIGINT", "continuous-SIGTERM-SIGTERM"],
+)
+def test_second_signal_aborts_at_once(kind, first, second, tmp_path):
+    """The first Ctrl-C or SIGTERM asks for a stop after the iteration; the second aborts at once: within seconds
+    of it the process is gone, in the middle of a rollout of a million steps (about a minute's work before the
+    iteration could end), without the checkpoint a clean stop writes."""
+    flags = ["--env", "CartPole-v1" if kind == "discrete" else "Pendulum-v1", "--num-envs", "1", "--num-steps",
+             "1000000", "--num-minibatches", "1", "--total-timesteps", "2000000", "--hidden-sizes", "16", "16",
+             "--log-dir", str(tmp_path)]  # fmt: skip
+    proc = subprocess.Popen([sys.executable, FILES[kind], *flags], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.time() + 60
+        while not glob.glob(str(tmp_path / "*" / "episodes.csv")) and time.time() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # inside the first rollout
+        proc.send_signal(first)
+        time.sleep(0.3)
+        assert proc.poll() is None  # the first signal only asks for a stop at the end of the iteration
+        proc.send_signal(second)
+        out, err = proc.communicate(timeout=15)  # the iteration alone would take far longer
+    finally:
+        proc.kill()
+    assert proc.returncode != 0 and "KeyboardInterrupt" in err, err[-2000:]
+    assert "received: stopped at step" not in out and not glob.glob(str(tmp_path / "*" / "agent.pt"))
 
 
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
@@ -110,3 +147,37 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
     for index, moments in opt_full["state"].items():
         for key in ("step", "exp_avg", "exp_avg_sq"):
             assert torch.equal(moments[key], opt_cut["state"][index][key]), (index, key)
+
+
+def test_sigint_then_resume_on_hopper_equals_an_uninterrupted_run(monkeypatch, tmp_path):
+    """The same on a MuJoCo env, whose simulator state (every writable MjData array) the checkpoint carries: a run
+    on Hopper-v5 stopped by SIGINT after iteration 3 (the signal is raised in-process, so it lands at a known
+    iteration) and continued with --resume in a fresh process writes the same episodes.csv, byte for byte, and
+    the same weights, optimizer and statistics as one run through in one go."""
+    pytest.importorskip("mujoco")
+    mod = SCRIPTS["continuous"]
+    flags = ["--env", "Hopper-v5", "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2",
+             "--update-epochs", "2", "--hidden-sizes", "16", "16", "--total-timesteps", "1024", "--save-every", "1",
+             "--eval-episodes", "0"]  # fmt: skip
+    import tyro
+
+    full = mod.train(tyro.cli(mod.Args, args=[*flags, "--log-dir", str(tmp_path / "full")]))
+    interrupt_at(monkeypatch, mod, 3)
+    cut = mod.train(tyro.cli(mod.Args, args=[*flags, "--log-dir", str(tmp_path / "cut")]))
+    assert cut["global_step"] == 3 * 128 and full["global_step"] == 1024
+    resumed = run_script(FILES["continuous"], "--resume", os.path.join(cut["run_dir"], "agent.pt"))
+    assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr
+
+    def outcome(run_dir):
+        with open(os.path.join(run_dir, "episodes.csv"), "rb") as f:
+            return f.read(), torch.load(os.path.join(run_dir, "agent.pt"), weights_only=True)
+
+    (csv_full, state_full), (csv_cut, state_cut) = outcome(full["run_dir"]), outcome(cut["run_dir"])
+    assert csv_full.count(b"\n") > 20 and csv_cut == csv_full
+    assert state_cut["global_step"] == state_full["global_step"] == 1024
+    for key in ("agent", "obs_rms", "reward_rms"):
+        for name, value in state_full[key].items():
+            assert torch.equal(torch.as_tensor(state_cut[key][name]), torch.as_tensor(value)), (key, name)
+    for index, moments in state_full["optimizer"]["state"].items():
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(moments[key], state_cut["optimizer"]["state"][index][key]), (index, key)
