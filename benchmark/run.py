@@ -5,11 +5,12 @@ Usage:
     python benchmark/run.py --suite report --seeds 5         # the report's configurations on our flags
     python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, 1M steps (long)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
+    python benchmark/run.py --suite tiny --results /tmp/bench  # seconds: what tests/test_benchmark.py runs
 
 Each run is `python ppo_*.py ...` in a subprocess, exactly what a user would type. Its per-episode CSV is
 copied to `benchmark/results/<suite>/episodes/<experiment>__<seed>.csv` with a `<...>.json` beside it
 (command, wall time); a restarted suite skips every run that has both. Then `results.md`, `results.json`
-and the plots are written to `benchmark/results/<suite>/`.
+and the plots are written to `benchmark/results/<suite>/` (`--results DIR`: to `DIR/<suite>/` instead).
 """
 
 import argparse
@@ -149,10 +150,24 @@ def beyond_suite(seeds: int | None) -> list[Experiment]:
     return exps
 
 
+# Small enough to run in seconds: the end-to-end test of this file, not a benchmark.
+TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "2",
+        "--hidden-sizes", "16", "16", "--total-timesteps", "2048"]  # fmt: skip
+
+
+def tiny_suite(seeds: int | None) -> list[Experiment]:
+    """One short run per script (CartPole on two seeds, Pendulum on one), a few seconds each."""
+    return [
+        Experiment("cartpole", "ppo_discrete.py", "CartPole-v1", TINY, seeds or 2, 30.0),
+        Experiment("pendulum", "ppo_continuous.py", "Pendulum-v1", TINY, seeds or 1, -1000.0),
+    ]
+
+
 def suite(name: str, seeds: int | None) -> list[Experiment]:
     if name == "report":
         return report_suite(seeds or 5)
-    return {"defaults": defaults_suite, "mujoco": mujoco_suite, "beyond": beyond_suite}[name](seeds)
+    suites = {"defaults": defaults_suite, "mujoco": mujoco_suite, "beyond": beyond_suite, "tiny": tiny_suite}
+    return suites[name](seeds)
 
 
 def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
@@ -319,15 +334,16 @@ def plot(summary: dict, out_dir: str, out_dir_name: str) -> list[str]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "beyond"], required=True)
+    parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "beyond", "tiny"], required=True)
     parser.add_argument("--seeds", type=int, default=None, help="seeds per experiment (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (each run uses one torch thread)")
     parser.add_argument("--only", default=None, help="run only experiments whose name contains this")
     parser.add_argument("--aggregate-only", action="store_true", help="skip running; rebuild tables and plots")
+    parser.add_argument("--results", default=RESULTS, help="folder of the suites' results (default: benchmark/results)")
     opts = parser.parse_args()
 
     exps = [e for e in suite(opts.suite, opts.seeds) if opts.only is None or opts.only in e.name]
-    out_dir = os.path.join(RESULTS, opts.suite)
+    out_dir = os.path.join(opts.results, opts.suite)
     os.makedirs(os.path.join(out_dir, "episodes"), exist_ok=True)
     # Seed by seed across experiments, so a suite stopped early has the first seeds of every experiment.
     jobs = [(e, s) for s in range(1, max(e.seeds for e in exps) + 1) for e in exps if s <= e.seeds]

@@ -4,6 +4,7 @@ Usage:
     python benchmark/throughput.py --preset cartpole     # the CartPole setting (4 x 128, 4 x 4 updates)
     python benchmark/throughput.py --preset pendulum     # 1 env x 2048 steps, 10 epochs x 32 minibatches
     python benchmark/throughput.py --script ppo_discrete.py --env Acrobot-v1 --flags "--num-envs 8"
+    python benchmark/throughput.py --preset tiny --repeats 1 --train-steps 1024 --out /tmp/tp  # seconds: the test's
 
 Measured `--repeats` times, interleaved (floors, then a training run, per repetition), and reported as
 medians; each floor repetition runs for at least a second:
@@ -44,6 +45,13 @@ PRESETS = {
         "Pendulum-v1",
         "--num-envs 1 --num-steps 2048 --update-epochs 10 --num-minibatches 32",
         -200.0,
+    ),  # fmt: skip
+    # Seconds, not a measurement: what tests/test_benchmark.py runs end to end (no time-to-solve target).
+    "tiny": (
+        "ppo_discrete.py",
+        "CartPole-v1",
+        "--num-envs 2 --num-steps 32 --update-epochs 1 --num-minibatches 2 --hidden-sizes 16 16",
+        None,
     ),  # fmt: skip
 }
 

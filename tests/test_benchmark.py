@@ -1,9 +1,14 @@
-"""The benchmark's aggregation, on hand-made per-episode CSVs whose table numbers are known."""
+"""The benchmark's aggregation on hand-made per-episode CSVs whose table numbers are known, and benchmark/run.py and
+benchmark/throughput.py end to end on their tiny suite and preset."""
 
+import csv
 import importlib.util
 import json
 import os
+import subprocess
+import sys
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
@@ -51,8 +56,81 @@ def test_table_numbers_from_hand_made_csvs(tmp_path):
 
 
 def test_rolling_mean_matches_definition():
-    import numpy as np
-
     x = np.arange(1.0, 31.0)
     r = bench.rolling_mean(x, 20)
     assert r[0] == 1.0 and r[19] == np.mean(x[:20]) and r[29] == np.mean(x[10:30])
+
+
+def run_bench(*args: str, tmp: str) -> subprocess.CompletedProcess:
+    """A benchmark script as documented; its temporary run directories go under `tmp`."""
+    env = {**os.environ, "TMPDIR": tmp}
+    out = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+def table_rows(path) -> dict[str, list[str]]:
+    rows = [line.strip("|").split(" | ") for line in path.read_text().splitlines() if line.startswith("| ")]
+    return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}  # rows[0]: the header
+
+
+def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
+    """benchmark/run.py as documented, on its tiny suite (CartPole on 2 seeds, Pendulum on 1), into --results: first
+    `--only cartpole` (only its runs happen), then the whole suite (the finished runs are skipped, not redone), then
+    `--aggregate-only` (nothing runs). The table's numbers are those of the runs' own CSVs (episodes, R20, R_avg,
+    T_avg, terminations, truncations, as mean ± std over seeds), and each CSV agrees with the summary line its
+    script printed; nothing is written into the repository's benchmark/results."""
+    results, suite = tmp_path / "results", tmp_path / "results" / "tiny"
+    repo_results = sorted(os.listdir(os.path.join(ROOT, "benchmark", "results")))
+    bench = lambda *flags: run_bench("benchmark/run.py", "--suite", "tiny", *flags, "--results", str(results),  # noqa: E731
+                                     tmp=str(tmp_path))  # fmt: skip
+    out = bench("--only", "cartpole")
+    assert "2 runs in suite 'tiny', 0 already done, 2 to run" in out.stdout
+    assert sorted(os.listdir(suite / "episodes")) == [f"cartpole__{s}.{e}" for s in (1, 2) for e in ("csv", "json")]
+    assert list(table_rows(suite / "results.md")) == ["cartpole"]
+    done = {name: (suite / "episodes" / name).read_bytes() for name in os.listdir(suite / "episodes")}
+    out = bench()
+    assert "3 runs in suite 'tiny', 2 already done, 1 to run" in out.stdout and "pendulum seed 1:" in out.stdout
+    assert all((suite / "episodes" / name).read_bytes() == data for name, data in done.items())
+    out = bench("--aggregate-only")
+    assert "runs in suite" not in out.stdout
+    rows = table_rows(suite / "results.md")
+    assert list(rows) == ["cartpole", "pendulum"]
+    assert (suite / "CartPole-v1.png").stat().st_size > 0 and (suite / "Pendulum-v1.png").stat().st_size > 0
+    summary = json.loads((suite / "results.json").read_text())
+    for name, seeds in (("cartpole", 2), ("pendulum", 1)):
+        per_seed = []
+        for seed in range(1, seeds + 1):
+            with open(suite / "episodes" / f"{name}__{seed}.csv") as f:
+                csv_rows = list(csv.DictReader(f))
+            returns = np.array([float(r["return"]) for r in csv_rows])
+            lengths = np.array([float(r["length"]) for r in csv_rows])
+            terminated = sum(int(r["terminated"]) for r in csv_rows)
+            per_seed.append([len(returns), returns[-20:].mean(), returns.mean(), lengths.mean(), terminated,
+                             len(returns) - terminated])  # fmt: skip
+            line = json.loads((suite / "episodes" / f"{name}__{seed}.json").read_text())["summary"]
+            assert line.startswith(f"{len(returns)} episodes, R20 {returns[-20:].mean():.2f}, 2,048 steps"), line
+            assert summary[name]["runs"][seed - 1]["episodes"] == len(returns)
+        values = np.array(per_seed, dtype=float)
+        formats = ["{:.1f}", "{:.2f}", "{:.2f}", "{:.2f}", "{:.1f}", "{:.1f}"]
+        stats = zip(formats, values.mean(0), values.std(0), strict=True)
+        expected = [f"{fmt.format(m)} ± {fmt.format(s)}" for fmt, m, s in stats]
+        assert rows[name][2] == str(seeds) and rows[name][3:9] == expected, (rows[name], expected)
+    assert sorted(os.listdir(os.path.join(ROOT, "benchmark", "results"))) == repo_results
+
+
+def test_throughput_py_end_to_end_on_the_tiny_preset(tmp_path):
+    """benchmark/throughput.py on its tiny preset: the table, and the JSON in --out, with floors and a training run
+    that make sense together (acting costs time beside stepping the env; the training run's time splits into
+    rollout and update; the combined floor is the harmonic sum of the rollout and update floors)."""
+    flags = ["--preset", "tiny", "--repeats", "1", "--train-steps", "1024", "--out", str(tmp_path / "out")]
+    out = run_bench("benchmark/throughput.py", *flags, tmp=str(tmp_path))
+    assert os.listdir(tmp_path / "out") == ["tiny.json"]
+    result = json.loads((tmp_path / "out" / "tiny.json").read_text())
+    assert len(result["per_repetition"]) == 1 and "time_to_solve_s" not in result
+    assert result["env_floor_sps"] > result["rollout_floor_sps"] > 0 and result["update_floor_sps"] > 0
+    combined = 1 / (1 / result["rollout_floor_sps"] + 1 / result["update_floor_sps"])
+    assert result["combined_floor_sps"] == pytest.approx(combined)
+    assert result["training_sps"] > 0 and 0 < result["rollout_fraction"] < 1 and result["peak_rss_mb"] > 50
+    for row in ("env floor", "rollout floor", "update floor", "training, after burn-in", "peak resident memory"):
+        assert row in out.stdout, row

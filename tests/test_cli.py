@@ -77,6 +77,22 @@ BAD_INPUTS = [
     ("discrete", ["--resume", "does/not/exist.pt"], "no such file"),
     ("continuous", ["--resume", "a.pt", "--eval-checkpoint", "b.pt"], "exclude each other"),
     ("discrete", ["--log-dir", "/dev/null/runs"], "cannot be written"),  # under a file: unwritable even as root
+    # check_args, one case per message (test_every_check_args_message_has_a_bad_input_case keeps it so)
+    ("continuous", ["--total-timesteps", "0"], "--total-timesteps must be > 0"),
+    ("discrete", ["--num-minibatches", "0"], "--num-minibatches must be > 0"),
+    ("continuous", ["--update-epochs", "0"], "--update-epochs must be > 0"),
+    ("discrete", ["--target-window", "0"], "--target-window must be > 0"),
+    ("continuous", ["--clip-coef", "0"], "--clip-coef must be > 0"),
+    ("discrete", ["--max-grad-norm", "-1"], "--max-grad-norm must be > 0"),
+    ("discrete", ["--gamma", "0"], "--gamma must be in (0, 1]"),
+    ("continuous", ["--gae-lambda", "1.5"], "--gae-lambda in [0, 1]"),
+    ("continuous", ["--ent-coef", "-0.01"], "--ent-coef and --vf-coef must be >= 0"),
+    ("discrete", ["--vf-coef", "-1"], "--ent-coef and --vf-coef must be >= 0"),
+    ("discrete", ["--target-kl", "0"], "--target-kl must be > 0"),
+    ("discrete", ["--eval-episodes", "-1"], "--eval-episodes must be >= 0"),
+    ("continuous", ["--hidden-sizes", "64", "0"], "every --hidden-sizes entry > 0"),
+    ("discrete", ["--eval-checkpoint", "a.pt", "--eval-episodes", "0"], "--eval-checkpoint needs --eval-episodes >= 1"),
+    *([("continuous", ["--device", "mps"], "MPS is not available")] if not torch.backends.mps.is_available() else []),
 ]
 
 
@@ -94,6 +110,38 @@ def test_bad_input_is_one_line_exit_2(kind, flags, needle, tmp_path):
     assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
     assert needle in lines[0] and lines[0].startswith(f"{FILES[kind]}: error:")
     assert os.listdir(tmp_path) == ["earlier_run"] and old.read_bytes() == b"an earlier run's checkpoint"
+
+
+def check_args_messages(path: str) -> list[str]:
+    """The leading text of every message `check_args` can fail with, read from the source: one per name in its
+    `positive` tuple, one per entry of its `checks` list."""
+    tree = ast.parse(open(os.path.join(ROOT, path)).read())
+    body = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "check_args").body
+    assigned = {n.targets[0].id: n.value for n in body if isinstance(n, ast.Assign)}
+    messages = [f"--{e.value.replace('_', '-')} must be > 0" for e in assigned["positive"].elts]
+    for entry in assigned["checks"].elts:
+        message = entry.elts[1]
+        messages.append((message if isinstance(message, ast.Constant) else message.values[0]).value)
+    return messages
+
+
+def test_every_check_args_message_has_a_bad_input_case(capsys):
+    """Each message check_args has (identical in both scripts) is what some case of BAD_INPUTS gets: a check added
+    without a case fails here."""
+    import tyro
+
+    messages = check_args_messages(FILES["discrete"])
+    assert messages == check_args_messages(FILES["continuous"]) and len(messages) == 19
+    covered = set()
+    for kind, flags, _ in BAD_INPUTS:
+        try:
+            SCRIPTS[kind].check_args(tyro.cli(SCRIPTS[kind].Args, args=flags))
+            continue  # refused later (env, checkpoint, log directory)
+        except SystemExit as e:
+            assert e.code == 2
+        line = capsys.readouterr().err.strip().removeprefix(f"{FILES[kind]}: error: ")
+        covered.add(max((m for m in messages if line.startswith(m)), key=len))
+    assert covered == set(messages), set(messages) - covered
 
 
 def read_episodes(run_dir: str) -> list[dict]:
