@@ -16,6 +16,9 @@ from conftest import ROOT, SCRIPTS, interrupt_at, run_script, small_args, spy
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
 CONTINUOUS = SCRIPTS["continuous"]
+# A run of seconds, should the flag under test fail to stop it before training.
+SMALL_FLAGS = ["--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--hidden-sizes", "16", "16",
+               "--total-timesteps", "64", "--eval-episodes", "1"]  # fmt: skip
 
 
 def env_for(mod, discrete: str, continuous: str) -> str:
@@ -259,7 +262,7 @@ def test_capture_video_without_its_extra_is_refused_in_one_line(kind, missing, t
     import sys
 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake), os.environ.get("PYTHONPATH", "")])}
-    cmd = [sys.executable, FILES[kind], "--capture-video", "--log-dir", str(tmp_path / "runs")]
+    cmd = [sys.executable, FILES[kind], "--capture-video", "--log-dir", str(tmp_path / "runs"), *SMALL_FLAGS]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
