@@ -53,6 +53,7 @@ def test_anneal_lr_follows_the_linear_schedule_also_when_resumed(mod, monkeypatc
 
 
 def test_no_anneal_lr_keeps_the_rate_constant(mod, monkeypatch, tmp_path):
+    """--no-anneal-lr: every one of the 6 iterations updates with --learning-rate itself."""
     lrs = lr_spy(monkeypatch, mod)
     mod.train(small_args(mod, env=env_for(mod, "CartPole-v1", "Pendulum-v1"), total_timesteps=384,
                          learning_rate=7e-4, anneal_lr=False, log_dir=str(tmp_path)))  # fmt: skip
