@@ -31,12 +31,16 @@ the complete ones there: its processes are killed and their directories removed.
 A worker that dies mid-trial: with a database, Optuna's heartbeat marks its trial failed after twice
 --heartbeat seconds and the trial is queued to run again; with a journal file (one machine, no heartbeat),
 every trial records its worker's host and pid, and a worker that finds a running trial of this host whose
-worker process is gone fails it and queues it again. Either way a trial is retried once.
+worker process is gone fails it and queues it again. Either way a trial is retried once. A worker that was
+only paused past the heartbeat (a suspended laptop, a database outage) drops that trial when it goes on. A
+worker that stops (Ctrl-C, SIGTERM, an error) kills its runs, removes their directories and queues its
+trials again; a run past --run-timeout is taken as hung and fails its trial.
 """
 
 import argparse
 import ctypes
 import datetime
+import decimal
 import glob
 import inspect
 import json
@@ -51,6 +55,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 import warnings
 from dataclasses import asdict, dataclass
 
@@ -67,10 +72,16 @@ POLL_S = 0.25  # how often runs are read: a run passes a checkpoint by at most t
 TMP_PREFIX = "ppo_tune_"  # run directories are <tmp>/ppo_tune_<worker pid>_*: a dead worker's can be found
 # Flags tune.py sets itself on every run; --space and --fixed may not name them.
 OWN_FLAGS = {"env", "seed", "total-timesteps", "eval-episodes", "log-dir", "target-return"}
+# Where a worker's database URL or password may be; its runs get an environment without them.
+STORAGE_VARS = {"TUNE_STORAGE", "PGPASSWORD", "PGPASSFILE"}
+RUN_GRACE_S, SLOWEST_STEPS_PER_S = 600, 100  # default --run-timeout: 10 min + the budget at 100 env steps a second
+IMPORTANCE_MIN_TRIALS = 10  # fewer complete trials: PED-ANOVA's best 10% is a single trial, no ranking
 
 # The default search spaces, one `flag=kind:args` per searched flag (the grammar of --space):
 #   float:LO:HI, loguniform:LO:HI, int:LO:HI (both ends included), choice:A,B,C (each choice may hold several
-#   words, "64 64"), bool (--flag or --no-flag). `hidden-width=...` stands for `--hidden-sizes W W`.
+#   words, "64 64"), bool (--flag or --no-flag), log1m:LO:HI (HI < 1: 1 - value is log-uniform, for discounts:
+#   0.99 to 0.999 is as wide as 0.9 to 0.99; Optuna's parameter is named 1-<flag> and holds 1 - value).
+#   `hidden-width=...` stands for `--hidden-sizes W W`.
 # The rollout shapes are powers of two from 256 transitions up, so every num-minibatches choice divides them,
 # and minibatches hold 16 rows or more: the costliest corner takes about 10x the gradient steps of the defaults.
 DEFAULT_SPACES = {
@@ -80,7 +91,7 @@ DEFAULT_SPACES = {
         "num-steps=choice:64,128,256",  # 64
         "update-epochs=int:2:12",  # 10
         "num-minibatches=choice:1,2,4,8,16",  # 4
-        "gamma=float:0.95:0.999",  # 0.99
+        "gamma=log1m:0.98:0.9995",  # 0.99
         "gae-lambda=float:0.8:1.0",  # 0.95
         "clip-coef=float:0.1:0.4",  # 0.2
         "ent-coef=loguniform:1e-5:0.05",  # 0 (a log scale cannot hold 0; 1e-5 is as good as none)
@@ -88,20 +99,20 @@ DEFAULT_SPACES = {
         "hidden-width=choice:32,64,128,256",  # 64 64
     ],
     "ppo_continuous.py": [
-        "learning-rate=loguniform:1e-4:5e-3",  # default 1e-3
-        "num-envs=choice:1,4,8,16",  # 8
-        "num-steps=choice:256,512,1024,2048",  # 128
+        "learning-rate=loguniform:1e-4:5e-3",  # default 3e-4
+        "num-envs=choice:1,4,8,16",  # 1
+        "num-steps=choice:256,512,1024,2048",  # 2048
         "update-epochs=int:2:12",  # 10
-        "num-minibatches=choice:1,2,4,8,16",  # 16
-        "gamma=float:0.9:0.999",  # 0.95
+        "num-minibatches=choice:1,2,4,8,16",  # 32 (not a choice: 8-row minibatches on the smallest rollout)
+        "gamma=log1m:0.98:0.9995",  # 0.995
         "gae-lambda=float:0.8:1.0",  # 0.95
         "clip-coef=float:0.1:0.4",  # 0.2
         "ent-coef=loguniform:1e-6:1e-2",  # 0
         "vf-coef=float:0.25:1.0",  # 0.5
-        "hidden-width=choice:64,128,256",  # 64 64
+        "hidden-width=choice:64,128,256",  # 256 256
         "norm-obs=bool",  # on
         "norm-reward=bool",  # on
-        "init-log-std=float:-2.0:0.5",  # 0
+        "init-log-std=float:-2.0:0.5",  # -0.5
     ],
 }
 
@@ -110,14 +121,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = OneLineErrorParser(
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="default search spaces:\n"
+        epilog="--space kinds: float:LO:HI, loguniform:LO:HI, int:LO:HI (ends included), choice:A,B,C, bool, and\n"
+        "  log1m:LO:HI (HI < 1) for discounts: 1 - value is log-uniform (gamma=log1m:0.98:0.9995 is as likely\n"
+        "  between 0.98 and 0.995 as between 0.995 and 0.9995); Optuna's parameter is 1-gamma\n"
+        "default search spaces:\n"
         + "\n".join(f"  {script}:\n    " + "\n    ".join(space) for script, space in DEFAULT_SPACES.items()),
     )
     study = parser.add_argument_group("the study (stored with it; every worker of a study must give the same)")
     study.add_argument("--script", help=f"the training script: {' or '.join(SCRIPTS)}")
     study.add_argument("--env", nargs="+", help="Gymnasium env id(s); several: one flag set for all of them")
     study.add_argument("--target", type=float, nargs="+", help="per env: minimize env steps to R20 >= this")
-    study.add_argument("--total-timesteps", type=int, help="budget of each run in env steps (default 100000)")
+    study.add_argument("--total-timesteps", type=int, nargs="+", help="budget of each run in env steps, one for "
+                       "all envs or one per --env (default 100000)")  # fmt: skip
     study.add_argument("--seeds", type=int, default=3, help="seeds 1..N per trial (default 3)")
     study.add_argument("--space", nargs="+", metavar="SPEC",
                        help="flags to search, `flag=kind:args` (see below); `default` is the script's own space; "
@@ -129,6 +144,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                        "(default: gymnasium's reward_threshold)")  # fmt: skip
     study.add_argument("--grid", choices=["report"], help="enqueue the report's CartPole grid (Tables 1-2)")
     study.add_argument("--compare", nargs="+", metavar="FLAGS", help='fixed flag sets as trials ("": defaults)')
+    study.add_argument("--enqueue", nargs="+", metavar="FLAGS",
+                       help='flag sets run first, then the search goes on ("": the defaults; flags left out take '
+                       "the script's defaults); each flag must be searched, a number outside its range is moved "
+                       "to the nearest end")  # fmt: skip
     run = parser.add_argument_group("this worker")
     run.add_argument("--study", help="study name (default: <script>-<env>, or report-grid)")
     run.add_argument("--storage", help="journal file or database URL (default: $TUNE_STORAGE, else "
@@ -141,8 +160,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     run.add_argument("--no-prune", action="store_true", help="same as --pruner none")
     run.add_argument("--heartbeat", type=int, default=60, help="database: seconds between heartbeats; a trial "
                      "silent for twice that is failed and retried (default 60)")  # fmt: skip
+    run.add_argument("--run-timeout", type=float, metavar="SECONDS",
+                     help="a run still going after this long (not counting its pauses) is taken as hung and fails "
+                     f"its trial (default {RUN_GRACE_S} s + its budget at {SLOWEST_STEPS_PER_S} env steps a "
+                     "second)")  # fmt: skip
     run.add_argument("--report", action="store_true", help="write <study>.md and <study>.png and print the table")
     run.add_argument("--out", default=RESULTS, help="where --report writes (default benchmark/results/tune)")
+    run.add_argument("--delete-study", action="store_true", help="remove a study left without its configuration "
+                     "(its creating worker died first)")  # fmt: skip
     return parser.parse_args(argv)
 
 
@@ -170,20 +195,34 @@ def say(message: str) -> None:
     print(mask(message), flush=True)
 
 
+def run_env() -> dict[str, str]:
+    """The environment of the scripts this worker starts: its own, without the database's URL and password."""
+    return {k: v for k, v in os.environ.items() if k not in STORAGE_VARS and not any(s in v for s in SECRETS)}
+
+
 # %% The search space
 
 
 @dataclass(frozen=True)
 class Param:
-    """One searched flag. `args`: (low, high) for float, loguniform and int; the choices for choice; () for bool."""
+    """One searched flag. `args`: (low, high) for float, loguniform, log1m and int; the choices for choice; () for
+    bool."""
 
     name: str
     kind: str
     args: tuple
 
+    @property
+    def key(self) -> str:
+        """Optuna's name for it: a log1m parameter holds 1 - the flag's value, and its name says so."""
+        return f"1-{self.name}" if self.kind == "log1m" else self.name
+
     def suggest(self, trial):
         if self.kind in ("float", "loguniform"):
             return trial.suggest_float(self.name, *self.args, log=self.kind == "loguniform")
+        if self.kind == "log1m":
+            low, high = self.args
+            return trial.suggest_float(self.key, one_minus(high), one_minus(low), log=True)
         if self.kind == "int":
             return trial.suggest_int(self.name, *self.args)
         if self.kind == "bool":
@@ -191,10 +230,13 @@ class Param:
         return trial.suggest_categorical(self.name, list(self.args))
 
     def flags(self, value) -> list[str]:
+        """The flags for Optuna's value of this parameter."""
         if self.kind == "bool":
             return [f"--{self.name}" if value else f"--no-{self.name}"]
         if self.kind in ("float", "loguniform"):
             value = f"{value:.4g}"  # what the run gets, and what its command line says
+        if self.kind == "log1m":  # 4 digits of 1 - gamma, not of gamma: 0.998766, not 0.9988
+            value = str(decimal.Decimal(1) - decimal.Decimal(f"{value:.4g}"))
         words = shlex.split(str(value))
         if self.name == "flags":  # --compare: the value is a whole flag set
             return words
@@ -202,14 +244,51 @@ class Param:
             return ["--hidden-sizes", *words, *words]
         return [f"--{self.name}", *words]
 
+    def value_of(self, words: list[str], where: str):
+        """Optuna's value for the flag's words as a user gives them (--enqueue): a number out of range is moved to
+        the nearest end (a log scale cannot hold a 0), a choice must be one of the choices."""
+        text = " ".join(words)
+        if self.name == "hidden-width":
+            if len(words) != 2 or words[0] != words[1]:
+                fail(f"{where}: --hidden-sizes {text} is not two equal widths, which the searched hidden-width is")
+            text = words[0]
+        if self.kind == "choice":
+            for choice in self.args:
+                if choice == text or (numeric(choice) and numeric(text) and float(choice) == float(text)):
+                    return choice
+            fail(f"{where}: --{self.name} {text} is not one of the searched choices {','.join(self.args)}")
+        try:
+            number = int(text) if self.kind == "int" else float(text)
+        except ValueError:
+            fail(f"{where}: --{self.name} {text!r} is not {'an integer' if self.kind == 'int' else 'a number'}")
+        low, high = self.args
+        if not low <= number <= high:
+            moved = min(max(number, low), high)
+            say(f"{where}: --{self.name} {text} is outside the searched {low:g} to {high:g}: it runs with {moved:g}")
+            number = moved
+        return one_minus(number) if self.kind == "log1m" else number
+
+
+def one_minus(x: float) -> float:
+    """1 - x in decimal, so that 1 - 0.9995 is 0.0005 and not 0.0005000000000000004."""
+    return float(decimal.Decimal(1) - decimal.Decimal(repr(x)))
+
+
+def numeric(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
 
 def parse_param(spec: str) -> Param:
     name, _, rest = spec.partition("=")
     kind, _, args = rest.partition(":")
     name = name.strip().removeprefix("--")
-    if not name or kind not in ("float", "loguniform", "int", "choice", "bool"):
-        raise ValueError(f"bad --space entry {spec!r}: expected flag=float|loguniform|int:LO:HI, flag=choice:A,B "
-                         "or flag=bool")  # fmt: skip
+    if not name or kind not in ("float", "loguniform", "log1m", "int", "choice", "bool"):
+        raise ValueError(f"bad --space entry {spec!r}: expected flag=float|loguniform|log1m|int:LO:HI, "
+                         "flag=choice:A,B or flag=bool")  # fmt: skip
     if kind == "bool":
         return Param(name, kind, ())
     if kind == "choice":
@@ -223,7 +302,53 @@ def parse_param(spec: str) -> Param:
         raise ValueError(f"bad --space entry {spec!r}: {kind} takes LO:HI numbers") from None
     if not low < high or (kind == "loguniform" and low <= 0):
         raise ValueError(f"bad --space entry {spec!r}: needs LO < HI" + (" and LO > 0" if kind == "loguniform" else ""))
+    if kind == "log1m" and high >= 1:
+        raise ValueError(f"bad --space entry {spec!r}: log1m samples 1 - value on a log scale, so needs HI < 1")
     return Param(name, kind, (low, high))
+
+
+def enqueued_params(flag_set: str, params: list[Param], defaults: dict) -> dict:
+    """An --enqueue flag set as Optuna's values of the space's parameters: the flags it gives, the script's
+    defaults for the others."""
+    where = f"--enqueue {flag_set!r}"
+    try:
+        words = shlex.split(flag_set)
+    except ValueError as e:
+        fail(f"{where}: {e}")
+    given: dict[str, list[str]] = {}  # flag name -> its words, as a user would type them (a later one wins)
+    for word in words:
+        if word.startswith("--"):
+            name, eq, value = word[2:].partition("=")
+            given[name] = [value] if eq else []
+        elif not given:
+            fail(f"{where}: {word!r} is not a flag")
+        else:
+            given[list(given)[-1]].append(word)
+    by_name = {p.name: p for p in params}
+    values = {}
+    for name, flag_words in given.items():
+        bare = name.removeprefix("no-")
+        if bare in by_name and by_name[bare].kind == "bool":
+            if flag_words:
+                fail(f"{where}: --{name} takes no value")
+            values[bare] = name == bare
+            continue
+        if name == "hidden-sizes" and "hidden-width" in by_name:
+            name = "hidden-width"
+        if name not in by_name:
+            fail(f"{where}: --{name} is not searched (--space): it cannot be set per trial; put it in --fixed")
+        values[name] = flag_words
+    out = {}
+    for p in params:
+        value = values.get(p.name)
+        if value is None:  # the script's default
+            value = defaults.get("hidden-sizes" if p.name == "hidden-width" else p.name)
+            if value is None:
+                fail(f"{where}: --{p.name} has no default to run with: give it")
+            if p.kind != "bool":
+                value = [str(v) for v in value] if isinstance(value, list) else [str(value)]
+        out[p.key] = value if p.kind == "bool" else p.value_of(value, where)
+    return out
 
 
 def fit_minibatches(flags: list[str]) -> list[str]:
@@ -242,8 +367,19 @@ def fit_minibatches(flags: list[str]) -> list[str]:
 def script_flags(script: str) -> set[str]:
     """The script's own flag names, from its --help (booleans appear as `x` and `no-x`)."""
     out = subprocess.run([sys.executable, os.path.join(ROOT, script), "--help"], capture_output=True, text=True,
-                         cwd=ROOT, env={**os.environ, "COLUMNS": "200"})  # fmt: skip
+                         cwd=ROOT, env={**run_env(), "COLUMNS": "200"})  # fmt: skip
     return set(re.findall(r"--([a-z][a-z0-9-]*)", out.stdout))
+
+
+def script_defaults(script: str) -> dict:
+    """The script's flag defaults, {"learning-rate": 0.0025, "hidden-sizes": [64, 64], ...}, from its Args."""
+    code = ("import dataclasses, json, sys; m = __import__(sys.argv[1]); "
+            "print(json.dumps({k.replace('_', '-'): v for k, v in dataclasses.asdict(m.Args()).items()}))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code, script[:-3]], capture_output=True, text=True, cwd=ROOT,
+                         env=run_env())  # fmt: skip
+    if out.returncode != 0:
+        fail(f"cannot read {script}'s defaults: {(out.stderr.strip().splitlines() or ['?'])[-1]}")
+    return json.loads(out.stdout)
 
 
 # %% What a study measures
@@ -257,12 +393,13 @@ class Setup:
     script: str
     envs: list[str]
     targets: list[float] | None
-    total_timesteps: int
+    total_timesteps: int | list[int]  # one budget for every env, or one per env
     seeds: int
     space: list[list]  # [name, kind, args] per Param
     fixed: str
     references: list[float] | None = None  # several envs, no target: the returns that normalize to 1
     baselines: list[float] | None = None  # ... and a random policy's: 0 (measured once, by the study's creator)
+    enqueue: list[str] | None = None  # --enqueue: flag sets the study's creator enqueued as its first trials
 
     @property
     def direction(self) -> str:
@@ -272,10 +409,24 @@ class Setup:
     def params(self) -> list[Param]:
         return [Param(name, kind, tuple(args)) for name, kind, args in self.space]
 
+    def budget(self, env_index: int) -> int:
+        return self.total_timesteps if isinstance(self.total_timesteps, int) else self.total_timesteps[env_index]
+
+    def budgets_text(self) -> str:
+        if isinstance(self.total_timesteps, int):
+            return f"{self.total_timesteps:,}"
+        return ", ".join(f"{e} {b:,}" for e, b in zip(self.envs, self.total_timesteps, strict=True))
+
+    def report_step(self, checkpoint: int) -> int:
+        """The step a checkpoint (1..9) is reported at: that fraction of the mean budget, the env step itself with
+        one budget; every run is at that fraction of its own budget."""
+        budgets = [self.budget(e) for e in range(len(self.envs))]
+        return sum(budgets) * checkpoint // (CHECKPOINTS * len(budgets))
+
     def command(self, env_index: int, seed: int, trial_flags: list[str]) -> list[str]:
         """A run exactly as a user would type it (the worker adds --log-dir, a temporary directory)."""
         cmd = ["python", self.script, "--env", self.envs[env_index], "--seed", str(seed),
-               "--total-timesteps", str(self.total_timesteps), "--eval-episodes", "0"]  # fmt: skip
+               "--total-timesteps", str(self.budget(env_index)), "--eval-episodes", "0"]  # fmt: skip
         if self.targets:
             cmd += ["--target-return", f"{self.targets[env_index]:g}"]
         return [*cmd, *shlex.split(self.fixed), *trial_flags]
@@ -283,7 +434,7 @@ class Setup:
     def run_score(self, env_index: int, returns: list[float], steps: list[int], solved_at: int | None) -> float:
         """The score of one run from its episodes so far (pass those up to a checkpoint for that checkpoint)."""
         if self.targets:
-            return float(solved_at) if solved_at is not None else PENALTY * self.total_timesteps
+            return float(solved_at) if solved_at is not None else PENALTY * self.budget(env_index)
         if not returns:
             return math.nan
         value = sum(returns[-FINAL_EPISODES:]) / len(returns[-FINAL_EPISODES:])
@@ -295,9 +446,10 @@ class Setup:
     def describe(self) -> str:
         if self.targets:
             goal = ", ".join(f"{e} {t:g}" for e, t in zip(self.envs, self.targets, strict=True))
+            cost = (f"{PENALTY:g} x {self.total_timesteps:,} = {PENALTY * self.total_timesteps:,.0f}"
+                    if isinstance(self.total_timesteps, int) else f"{PENALTY:g} x its budget")  # fmt: skip
             return (f"mean over runs of the env steps until R{TARGET_WINDOW} reaches the target ({goal}); a run "
-                    f"that never does counts {PENALTY:g} x {self.total_timesteps:,} = "
-                    f"{PENALTY * self.total_timesteps:,.0f}. Lower is better.")  # fmt: skip
+                    f"that never does counts {cost}. Lower is better.")  # fmt: skip
         text = f"mean over runs of the mean return of the last {FINAL_EPISODES} training episodes"
         if self.baselines:
             norms = ", ".join(f"{e}: random {b:.1f}, reference {r:g}"
@@ -351,8 +503,8 @@ def storage_label(spec: str) -> str:
 
 
 def retry(study, trial, why: str = "") -> None:
-    """Queue again, once, a failed trial whose worker died (found by the heartbeat check or the journal's
-    dead-pid check) or was stopped."""
+    """Queue again, once, a failed trial whose worker died (found by the journal's dead-pid check) or was
+    stopped."""
     worker = trial.user_attrs.get("worker", {})
     why = why or f"its worker {worker.get('host', '?')}:{worker.get('pid', '?')} died"
     if "retry_of" in trial.user_attrs:
@@ -361,6 +513,14 @@ def retry(study, trial, why: str = "") -> None:
         return
     study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number})
     say(f"trial {trial.number}: {why}; marked failed and queued to run again")
+
+
+def heartbeat_stopped(study, trial) -> None:
+    """Optuna's callback for a trial whose heartbeat is older than the grace period: its worker may be dead, or
+    only paused (it then drops the trial when it goes on)."""
+    worker = trial.user_attrs.get("worker", {})
+    retry(study, trial, f"the heartbeat of its worker {worker.get('host', '?')}:{worker.get('pid', '?')} stopped "
+          "(dead, paused, or cut off from the database)")  # fmt: skip
 
 
 def open_storage(spec: str, heartbeat: int):
@@ -384,7 +544,7 @@ def open_storage(spec: str, heartbeat: int):
         try:
             return optuna.storages.RDBStorage(spec, engine_kwargs={"pool_pre_ping": True, "connect_args": connect},
                                               heartbeat_interval=heartbeat, grace_period=2 * heartbeat,
-                                              **{callback: retry})  # fmt: skip
+                                              **{callback: heartbeat_stopped})  # fmt: skip
         except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
             # Workers started together on an empty database race to create Optuna's tables; the loser retries.
             if attempt == 4:
@@ -397,7 +557,7 @@ def make_sampler_and_pruner(setup: Setup, pruner: str):
 
     # constant_liar: running trials count as bad guesses for now, so parallel workers do not all sample one point.
     sampler = optuna.samplers.TPESampler(multivariate=True, constant_liar=True)
-    warmup = setup.total_timesteps // 4
+    warmup = setup.report_step(CHECKPOINTS) // 4  # 25% of the (mean) budget
     if pruner == "none":
         return sampler, optuna.pruners.NopPruner()
     if pruner == "median":
@@ -407,7 +567,7 @@ def make_sampler_and_pruner(setup: Setup, pruner: str):
     return sampler, optuna.pruners.ThresholdPruner(**side, n_warmup_steps=warmup)
 
 
-def open_study(storage, name: str, setup: Setup, enqueue: list[dict], pruner: str):
+def open_study(storage, name: str, setup: Setup, enqueue: list[dict], pruner: str, me: dict, remove: str):
     """Create the study, or join it; a study made by another command (direction, script, envs, ...) is refused."""
     import optuna
 
@@ -421,7 +581,7 @@ def open_study(storage, name: str, setup: Setup, enqueue: list[dict], pruner: st
             fail(f"study {name!r} exists and {study.direction.name.lower()}s (it was made "
                  f"{'with' if setup.direction == 'maximize' else 'without'} --target); this command "
                  f"{setup.direction}s: use another --study")  # fmt: skip
-        stored = stored_setup(study, wait=True)
+        stored = stored_setup(study, remove, wait=True)
         mine, theirs = asdict(setup), asdict(stored)
         for key, value in json.loads(json.dumps(mine)).items():  # lists and tuples alike
             if key != "baselines" and value != theirs[key]:
@@ -429,7 +589,8 @@ def open_study(storage, name: str, setup: Setup, enqueue: list[dict], pruner: st
                         "references": "reference"}.get(key, key.replace("_", "-"))  # fmt: skip
                 fail(f"study {name!r} exists with --{flag} {theirs[key]} (this command: {value}); use another "
                      "--study or the same flags")  # fmt: skip
-        return study, stored
+        return study, stored  # resumed or joined: its trials were enqueued when it was made
+    study.set_user_attr("creator", me)  # so that a worker waiting for the configuration sees if this one died
     if setup.baselines is None and setup.references:
         setup.baselines = [random_return(env) for env in setup.envs]
     for params in enqueue:
@@ -438,13 +599,43 @@ def open_study(storage, name: str, setup: Setup, enqueue: list[dict], pruner: st
     return study, setup
 
 
-def stored_setup(study, wait: bool = False) -> Setup:
+def stored_setup(study, remove: str, wait: bool = False) -> Setup:
+    """The study's configuration; with `wait`, for up to 30 s while its creator writes it. A study left without
+    one (its creator died first, or another tool made it) is refused with the command that removes it."""
     deadline = time.time() + (30 if wait else 0)
-    while "config" not in study.user_attrs and time.time() < deadline:
-        time.sleep(0.5)  # the worker that created the study is still writing it
-    if "config" not in study.user_attrs:
-        fail(f"study {study.study_name!r} has no tune.py configuration: was it made by another tool?")
-    return Setup(**study.user_attrs["config"])
+    creator = None
+    while "config" not in study.user_attrs:
+        creator = study.user_attrs.get("creator")
+        if creator and creator["host"] == socket.gethostname() and not alive(creator["pid"], creator["start"]):
+            break  # it died before storing it: no point waiting
+        if time.time() >= deadline:
+            break
+        time.sleep(0.5)
+    else:
+        return Setup(**study.user_attrs["config"])
+    why = (f"its creating worker {creator['host']}:{creator['pid']} died before storing it" if creator
+           else "its creating worker died before storing it, or another tool made it")  # fmt: skip
+    fail(f"study {study.study_name!r} has no tune.py configuration ({why}): remove it with `{remove}` and run "
+         "this command again")  # fmt: skip
+
+
+def delete_study(storage, name: str, label: str) -> None:
+    """--delete-study: remove a study left without its configuration (not one that has it, nor one being made)."""
+    import optuna
+
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        fail(f"no study {name!r} in {label}")
+    attrs, trials = study.user_attrs, study.get_trials(deepcopy=False)
+    if "config" in attrs:
+        fail(f"study {name!r} has its configuration and {len(trials)} trials: --delete-study removes only a study "
+             "left without one (optuna delete-study removes any)")  # fmt: skip
+    creator = attrs.get("creator")
+    if creator and creator["host"] == socket.gethostname() and alive(creator["pid"], creator["start"]):
+        fail(f"study {name!r} is being created by the worker with pid {creator['pid']}: it is not left over")
+    optuna.delete_study(study_name=name, storage=storage)
+    say(f"study {name!r} removed from {label} (it held {len(trials)} trials)")
 
 
 # %% One training run
@@ -489,12 +680,12 @@ def die_with_parent(parent: int):
 class Run:
     """One training run in its own process group and temporary directory; episodes.csv is read as it grows."""
 
-    def __init__(self, command: list[str], target: float | None):
-        self.command, self.target = command, target
+    def __init__(self, command: list[str], label: str, budget: int, target: float | None, limit_s: float):
+        self.command, self.label, self.budget, self.target, self.limit_s = command, label, budget, target, limit_s
         self.log_dir = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}_")
         self.output = open(os.path.join(self.log_dir, "output.txt"), "w")
         argv = [sys.executable, os.path.join(ROOT, command[1]), *command[2:], "--log-dir", self.log_dir]
-        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.output, stderr=subprocess.STDOUT,
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.output, stderr=subprocess.STDOUT, env=run_env(),
                                      start_new_session=True, preexec_fn=die_with_parent(os.getpid()))  # fmt: skip
         self.steps: list[int] = []  # global step at the end of each episode
         self.returns: list[float] = []
@@ -502,8 +693,20 @@ class Run:
         self.returncode: int | None = None
         self.killed = False
         self.paused = False  # stopped (SIGSTOP) at a checkpoint, waiting for its trial's other runs
+        # Time spent running, pauses left out; monotonic: a suspended machine's sleep does not count either.
+        self._ran_s, self._since = 0.0, time.monotonic()
         self._csv, self._offset, self._partial = None, 0, ""
         self._tail: str | None = None  # the end of the run's output, kept when its directory is removed
+
+    def checkpoint_step(self, checkpoint: int) -> int:
+        """The env step of checkpoint 1..9 in this run: that fraction of its own budget."""
+        return self.budget * checkpoint // CHECKPOINTS
+
+    def running_s(self) -> float:
+        return self._ran_s + (0.0 if self.paused else time.monotonic() - self._since)
+
+    def hung(self) -> bool:
+        return self.returncode is None and self.running_s() > self.limit_s
 
     def poll(self) -> None:
         """Read the rows written since the last poll, then whether the process has ended (then all its rows)."""
@@ -539,11 +742,11 @@ class Run:
 
     def pause(self) -> None:
         self.signal(signal.SIGSTOP)
-        self.paused = True
+        self._ran_s, self.paused = self.running_s(), True
 
     def resume(self) -> None:
         self.signal(signal.SIGCONT)
-        self.paused = False
+        self._since, self.paused = time.monotonic(), False
 
     def reached(self, step: int) -> bool:
         return self.returncode is not None or (bool(self.steps) and self.steps[-1] >= step)
@@ -578,7 +781,9 @@ class Run:
 
     def close(self, kill: bool = False) -> None:
         """Stop the run if it is still going (SIGKILL, which a paused process gets too), read its last rows, and
-        remove its directory."""
+        remove its directory. Once: a trial dropped while it ends may close it again."""
+        if self._tail is not None:
+            return
         if kill and self.proc.poll() is None:
             self.killed = True
             self.signal(signal.SIGKILL)
@@ -601,14 +806,15 @@ class TrialRun:
     (SIGSTOP) and gives it its slot. So a trial with more runs than slots is judged at 10% of the budget
     after about 10% of its compute, not after its first runs have finished."""
 
-    def __init__(self, trial, setup: Setup, worker: dict):
-        self.trial, self.setup = trial, setup
+    def __init__(self, trial, setup: Setup, worker: dict, run_timeout: float | None):
+        self.trial, self.setup, self.run_timeout = trial, setup, run_timeout
         self.flags = fit_minibatches([f for p in setup.params for f in p.flags(p.suggest(trial))])
         self.jobs = [(e, s) for e in range(len(setup.envs)) for s in range(1, setup.seeds + 1)]
         self.commands = [setup.command(e, s, self.flags) for e, s in self.jobs]
         self.runs: list[Run] = []  # started so far, in the order of self.jobs
         self.reported = 0  # checkpoints done
         self.pruned_at: tuple[int, float] | None = None  # (step, value) of the checkpoint that pruned it
+        self.failure: str | None = None  # why it failed, once it has
         trial.set_user_attr("worker", worker)
         trial.set_user_attr("flags", shlex.join(self.flags))
         trial.set_user_attr("commands", [shlex.join(c) for c in self.commands])  # no --log-dir, no password
@@ -620,58 +826,71 @@ class TrialRun:
         return sum(r.returncode is None and not r.paused for r in self.runs)
 
     def checkpoint(self) -> int | None:
-        """The env step of the next checkpoint to report; None once all are."""
-        if self.reported >= CHECKPOINTS - 1:
-            return None
-        return self.setup.total_timesteps * (self.reported + 1) // CHECKPOINTS
+        """The next checkpoint to report, 1..9; None once all are."""
+        return self.reported + 1 if self.reported < CHECKPOINTS - 1 else None
 
     def may_resume(self) -> list[Run]:
         """Paused runs that are behind the next checkpoint, so may go on."""
-        step = self.checkpoint()
-        return [r for r in self.runs if r.paused and (step is None or not r.reached(step))]
+        k = self.checkpoint()
+        return [r for r in self.runs if r.paused and (k is None or not r.reached(r.checkpoint_step(k)))]
 
     def hold(self) -> None:
         """Pause the runs that have passed the next checkpoint if a run behind it is waiting for a slot."""
-        step = self.checkpoint()
-        if step is not None and (self.pending() or self.may_resume()):
+        k = self.checkpoint()
+        if k is not None and (self.pending() or self.may_resume()):
             for r in self.runs:
-                if r.returncode is None and not r.paused and r.reached(step):
+                if r.returncode is None and not r.paused and r.reached(r.checkpoint_step(k)):
                     r.pause()
 
     def start_next(self) -> Run:
         env_index, seed = self.jobs[len(self.runs)]
         target = self.setup.targets[env_index] if self.setup.targets else None
-        run = Run(self.commands[len(self.runs)], target)
+        budget = self.setup.budget(env_index)
+        limit = self.run_timeout or RUN_GRACE_S + budget / SLOWEST_STEPS_PER_S
+        label = f"{self.setup.envs[env_index]} seed {seed}"
+        run = Run(self.commands[len(self.runs)], label, budget, target, limit)
         self.runs.append(run)
-        say(f"trial {self.trial.number}: {self.setup.envs[env_index]} seed {seed} started (pid {run.proc.pid})")
+        say(f"trial {self.trial.number}: {label} started (pid {run.proc.pid})")
         return run
 
-    def value(self, until: int | None = None) -> float:
-        """The objective over all runs, from their episodes up to env step `until` (None: all of them)."""
+    def value(self, checkpoint: int | None = None) -> float:
+        """The objective over all runs, from their episodes up to a checkpoint (None: all of them)."""
         started = zip(self.jobs, self.runs, strict=False)  # the runs started so far: the first jobs
-        scores = [self.setup.run_score(e, *run.episodes_until(until)) for (e, _), run in started]
+        scores = [self.setup.run_score(e, *run.episodes_until(checkpoint and run.checkpoint_step(checkpoint)))
+                  for (e, _), run in started]  # fmt: skip
         return sum(scores) / len(scores) if scores and not any(math.isnan(s) for s in scores) else math.nan
 
     def poll(self) -> str | None:
-        """Read the runs, report the checkpoints every run has passed; 'pruned', 'failed', 'complete' or None."""
+        """Read the runs, report the checkpoints every run has passed; 'pruned', 'failed' (with self.failure),
+        'complete' or None. Storage errors propagate (UpdateFinishedTrialError: another worker failed it)."""
         for run in self.runs:
             if run.returncode is None:
                 run.poll()
                 if run.returncode is not None and run.error():
+                    self.failure = f"{run.label}: {run.error()}"
                     return "failed"
-        while self.reported < CHECKPOINTS - 1:
-            step = self.setup.total_timesteps * (self.reported + 1) // CHECKPOINTS
-            if self.pending() or not all(run.reached(step) for run in self.runs):
+                if run.hung():
+                    self.failure = (f"{run.label} ran past the run time limit, {run.limit_s:g} s (--run-timeout), "
+                                    "and is taken as hung")  # fmt: skip
+                    return "failed"
+        while (k := self.checkpoint()) is not None:
+            if self.pending() or not all(run.reached(run.checkpoint_step(k)) for run in self.runs):
                 break
             self.reported += 1
-            value = self.value(step)
+            value = self.value(k)
             if math.isnan(value):  # no episode has ended yet in some run
                 continue
+            step = self.setup.report_step(k)
             self.trial.report(value, step)
             if self.trial.should_prune():
                 self.pruned_at = (step, value)
                 return "pruned"
         if not self.pending() and all(r.returncode is not None for r in self.runs):
+            if math.isnan(self.value()):
+                empty = [r.label for r in self.runs if not r.returns]
+                self.failure = (f"no episode ended in {', '.join(empty)}: the objective is NaN (raise "
+                                "--total-timesteps, or shorten the env's episodes)")  # fmt: skip
+                return "failed"
             return "complete"
         self.hold()
         return None
@@ -737,123 +956,196 @@ def remove_dead_run_dirs() -> None:
 # %% The worker loop
 
 
-def work(study, storage, setup: Setup, trials: int, workers: int, heartbeat: int) -> None:
-    """Keep `workers` runs going until the study has `trials` finished (complete or pruned) trials. A new trial
-    starts only while finished + running trials (any worker's) are fewer: at most one per worker over."""
-    import optuna
-    from optuna.trial import TrialState
+class Stop(Exception):
+    """Trials keep failing: the worker stops (exit 1)."""
 
-    me = {"host": socket.gethostname(), "pid": os.getpid(), "start": process_start(os.getpid())}
-    database = isinstance(storage, optuna.storages.RDBStorage)
-    active: list[TrialRun] = []
-    beats: dict[int, float] = {}  # trial number -> when this worker last recorded its heartbeat
-    failures_in_row, next_check, waiting_said = 0, 0.0, False
 
-    def counts() -> tuple[int, int]:
-        states = [t.state for t in study.get_trials(deepcopy=False)]
+def worker_identity() -> dict:
+    return {"host": socket.gethostname(), "pid": os.getpid(), "start": process_start(os.getpid())}
+
+
+class Worker:
+    """Keeps `slots` runs going until the study has `trials` finished (complete or pruned) trials. A new trial
+    starts only while finished + running trials (any worker's) are fewer: at most one per worker over.
+
+    One pass of the loop: heartbeats, then each trial's runs read (a trial may end: finish, or drop it if another
+    worker failed it meanwhile), then the free slots filled. Whatever ends the loop, `abandon` leaves nothing
+    behind: runs killed, their directories removed, the running trials failed and queued again."""
+
+    def __init__(self, study, storage, setup: Setup, trials: int, slots: int, heartbeat: int,
+                 run_timeout: float | None, me: dict):  # fmt: skip
+        import optuna
+
+        self.study, self.storage, self.setup, self.trials, self.slots = study, storage, setup, trials, slots
+        self.heartbeat, self.run_timeout, self.me = heartbeat, run_timeout, me
+        self.database = isinstance(storage, optuna.storages.RDBStorage)
+        self.active: list[TrialRun] = []
+        self.beats: dict[int, float] = {}  # trial number -> when this worker last recorded its heartbeat
+        self.failures_in_row, self.next_check, self.waiting_said = 0, 0.0, False
+
+    def run(self) -> None:
+        try:
+            remove_dead_run_dirs()
+            reap_dead_workers(self.study, self.storage, self.me)
+            while True:
+                self.beat()
+                self.poll_trials()
+                self.fill_slots()
+                if self.done():
+                    return
+                time.sleep(POLL_S)
+        finally:
+            self.abandon(sys.exc_info()[1])
+
+    def counts(self) -> tuple[int, int]:
+        from optuna.trial import TrialState
+
+        states = [t.state for t in self.study.get_trials(deepcopy=False)]
         return states.count(TrialState.COMPLETE) + states.count(TrialState.PRUNED), states.count(TrialState.RUNNING)
 
-    def start_trial() -> TrialRun:
-        trial = study.ask()
-        if database:  # what study.optimize's heartbeat thread does; at once, or a trial dying now goes unseen
-            storage.record_heartbeat(trial._trial_id)
-            beats[trial.number] = time.time()
-        tr = TrialRun(trial, setup, me)
+    def beat(self) -> None:
+        """Database: each running trial's heartbeat every --heartbeat seconds (what study.optimize's thread does)."""
+        for tr in self.active if self.database else []:
+            if time.time() - self.beats[tr.trial.number] >= self.heartbeat:
+                self.storage.record_heartbeat(tr.trial._trial_id)
+                self.beats[tr.trial.number] = time.time()
+
+    def poll_trials(self) -> None:
+        import optuna
+
+        for tr in list(self.active):
+            try:
+                outcome = tr.poll()
+                if outcome:
+                    self.finish(tr, outcome)
+            except optuna.exceptions.UpdateFinishedTrialError:
+                self.drop(tr)
+
+    def fill_slots(self) -> None:
+        """Paused runs that may go on first, then the started trials' next runs, then a new trial."""
+        free = self.slots - sum(tr.running() for tr in self.active)
+        while free > 0:
+            paused = next((r for t in self.active for r in t.may_resume()), None)
+            if paused is not None:
+                paused.resume()
+            else:
+                tr = next((t for t in self.active if t.pending()), None) or self.new_trial()
+                if tr is None:
+                    return
+                tr.start_next()
+            free -= 1
+
+    def new_trial(self) -> TrialRun | None:
+        """A trial, if the study needs one (asked at most every 5 s once it did not), after failing the dead
+        workers' trials (they may be run again first)."""
+        from optuna.trial import TrialState
+
+        if time.time() < self.next_check:
+            return None
+        reap_dead_workers(self.study, self.storage, self.me)
+        remove_dead_run_dirs()
+        finished, running = self.counts()
+        if finished + running >= self.trials:
+            self.next_check = time.time() + 5
+            return None
+        trial = self.study.ask()
+        if self.database:  # at once, or a trial whose worker dies now goes unseen
+            self.storage.record_heartbeat(trial._trial_id)
+            self.beats[trial.number] = time.time()
+        try:
+            tr = TrialRun(trial, self.setup, self.me, self.run_timeout)
+        except BaseException:
+            self.study.tell(trial, state=TrialState.FAIL)  # its flags could not be made: not worth a retry
+            raise
+        self.active.append(tr)
         retried = trial.user_attrs.get("retry_of")
         say(f"trial {trial.number} started{f' (retry of trial {retried})' if retried is not None else ''}: "
             f"{shlex.join(tr.flags) or '(defaults)'}")  # fmt: skip
         return tr
 
-    def end(tr: TrialRun, outcome: str) -> None:
-        nonlocal failures_in_row
+    def finish(self, tr: TrialRun, outcome: str) -> None:
+        """Store a trial's outcome and its runs' results; three failures in a row stop the worker."""
+        from optuna.trial import TrialState
+
         tr.close(kill=outcome != "complete")  # a complete trial's runs have all ended
         results = tr.results()
         tr.trial.set_user_attr("runs", results)
         tr.trial.set_user_attr("env_steps", sum(r["env_steps"] for r in results))
-        try:
-            if outcome == "complete":
-                value = tr.value()
-                study.tell(tr.trial, value)
-                best = study.best_trial
-                per_run = ", ".join(f"{r['score']:.4g}" for r in results)
-                say(f"trial {tr.trial.number} complete: {value:.4g} (per run {per_run}); best: trial {best.number}, "
-                    f"{best.value:.4g} [{counts()[0]}/{trials} finished]")  # fmt: skip
-            elif outcome == "pruned":
-                study.tell(tr.trial, state=TrialState.PRUNED)
-                step, value = tr.pruned_at
-                say(f"trial {tr.trial.number} pruned at step {step:,}: {value:.4g}; its runs are stopped "
-                    f"[{counts()[0]}/{trials} finished]")  # fmt: skip
-            else:
-                error = next(r.error() for r in tr.runs if r.returncode is not None and r.error())
-                tr.trial.set_user_attr("error", error)
-                study.tell(tr.trial, state=TrialState.FAIL)
-                say(f"trial {tr.trial.number} failed: {error}")
-        except (ValueError, optuna.exceptions.UpdateFinishedTrialError):
-            say(f"trial {tr.trial.number} was failed meanwhile by another worker (no heartbeat for too long); "
-                "its result is dropped")  # fmt: skip
-        failures_in_row = failures_in_row + 1 if outcome == "failed" else 0
-        if failures_in_row >= 3:
-            raise Stop(f"3 trials in a row failed, the last with: {tr.trial.user_attrs.get('error')}")
+        if outcome == "complete":
+            value = tr.value()
+            self.tell(tr, TrialState.COMPLETE, value)
+            best = self.study.best_trial
+            per_run = ", ".join(f"{r['score']:.4g}" for r in results)
+            say(f"trial {tr.trial.number} complete: {value:.4g} (per run {per_run}); best: trial {best.number}, "
+                f"{best.value:.4g} [{self.counts()[0]}/{self.trials} finished]")  # fmt: skip
+        elif outcome == "pruned":
+            self.tell(tr, TrialState.PRUNED)
+            step, value = tr.pruned_at
+            say(f"trial {tr.trial.number} pruned at step {step:,}: {value:.4g}; its runs are stopped "
+                f"[{self.counts()[0]}/{self.trials} finished]")  # fmt: skip
+        else:
+            tr.trial.set_user_attr("error", tr.failure)
+            self.tell(tr, TrialState.FAIL)
+            say(f"trial {tr.trial.number} failed: {tr.failure}")
+        self.failures_in_row = self.failures_in_row + 1 if outcome == "failed" else 0
+        if self.failures_in_row >= 3:
+            raise Stop(f"3 trials in a row failed, the last with: {tr.failure}")
 
-    try:
-        remove_dead_run_dirs()
-        reap_dead_workers(study, storage, me)
-        while True:
-            for tr in list(active):
-                if database and time.time() - beats[tr.trial.number] >= heartbeat:
-                    storage.record_heartbeat(tr.trial._trial_id)
-                    beats[tr.trial.number] = time.time()
-                outcome = tr.poll()
-                if outcome:
-                    active.remove(tr)
-                    end(tr, outcome)
-            free = workers - sum(tr.running() for tr in active)
-            while free > 0:  # paused runs that may go on first, then the started trials' next runs, then a new trial
-                paused = next((r for t in active for r in t.may_resume()), None)
-                if paused is not None:
-                    paused.resume()
-                    free -= 1
-                    continue
-                tr = next((t for t in active if t.pending()), None)
-                if tr is None:
-                    if time.time() < next_check:
-                        break
-                    reap_dead_workers(study, storage, me)
-                    remove_dead_run_dirs()
-                    finished, running = counts()
-                    if finished + running >= trials:
-                        next_check = time.time() + 5
-                        break
-                    tr = start_trial()
-                    active.append(tr)
-                tr.start_next()
-                free -= 1
-            if not active:
-                finished, running = counts()
-                if finished >= trials:
-                    say(f"study {study.study_name!r}: {finished} finished trials of {trials}; this worker is done")
-                    return
-                if not waiting_said:
-                    say(f"{finished} of {trials} trials finished, {running} running elsewhere: waiting for them")
-                    waiting_said = True
-            time.sleep(POLL_S)
-    except (KeyboardInterrupt, Stop) as stop:  # Ctrl-C, SIGTERM, failures: stop the runs, queue their trials again
-        for tr in active:
+    def tell(self, tr: TrialRun, state, value: float | None = None) -> None:
+        """study.tell; a trial another worker has failed meanwhile raises UpdateFinishedTrialError, as its
+        attributes do. Told, it is no longer this worker's to abandon."""
+        import optuna
+
+        told = self.study.tell(tr.trial, value, state=state, skip_if_finished=True)
+        self.active.remove(tr)
+        if told.state != state:
+            raise optuna.exceptions.UpdateFinishedTrialError(f"trial {tr.trial.number} is {told.state.name}")
+
+    def drop(self, tr: TrialRun) -> None:
+        """Another worker failed this trial and queued it again: this one's heartbeat had stopped (it was paused,
+        or cut off from the database) for longer than the grace period."""
+        if tr in self.active:
+            self.active.remove(tr)
+        tr.close(kill=True)
+        say(f"trial {tr.trial.number} was failed by another worker while this one was paused; its result is dropped")
+
+    def done(self) -> bool:
+        if self.active:
+            return False
+        finished, running = self.counts()
+        if finished >= self.trials:
+            say(f"study {self.study.study_name!r}: {finished} finished trials of {self.trials}; this worker is done")
+            return True
+        if not self.waiting_said:
+            say(f"{finished} of {self.trials} trials finished, {running} running elsewhere: waiting for them")
+            self.waiting_said = True
+        return False
+
+    def abandon(self, error: BaseException | None) -> None:
+        """The loop ended (Ctrl-C, SIGTERM, failures, any error): kill the runs, remove their directories, fail
+        the running trials and queue them again. A second Ctrl-C or SIGTERM now ends the worker at once."""
+        import optuna
+        from optuna.trial import TrialState
+
+        if not self.active:
+            return
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        why = {KeyboardInterrupt: "its worker was stopped", Stop: "its worker stopped after 3 failed trials"}.get(
+            type(error), f"its worker stopped on an error ({type(error).__name__})")  # fmt: skip
+        for tr in self.active:
             tr.close(kill=True)
+        for tr in self.active:
             try:
-                study.tell(tr.trial, state=TrialState.FAIL)
-                frozen = next(t for t in study.get_trials(deepcopy=False) if t.number == tr.trial.number)
-                retry(study, frozen, "its worker was stopped")
+                self.study.tell(tr.trial, state=TrialState.FAIL)
+                frozen = next(t for t in self.study.get_trials(deepcopy=False) if t.number == tr.trial.number)
+                retry(self.study, frozen, why)
             except (ValueError, optuna.exceptions.UpdateFinishedTrialError):
                 pass  # already failed by another worker, which queued it again
-        if isinstance(stop, Stop):
-            fail(str(stop), code=1)
-        say("interrupted")
-        sys.exit(130)
-
-
-class Stop(Exception):
-    """Trials keep failing: the worker stops (exit 1)."""
+            except Exception as e:  # the storage itself may be what failed
+                say(f"trial {tr.trial.number}: could not be marked failed ({type(e).__name__}); the heartbeat or the "
+                    "journal's dead-pid check will")  # fmt: skip
+        self.active = []
 
 
 # %% The report
@@ -868,10 +1160,9 @@ def write_report(study, setup: Setup, label: str, out_dir: str) -> str:
     failed = by_state[TrialState.FAIL]
     best = sorted(complete, key=lambda t: t.value, reverse=setup.direction == "maximize")[:5]
     steps = lambda ts: sum(t.user_attrs.get("env_steps", 0) for t in ts)  # noqa: E731
-    runs_per_trial = len(setup.envs) * setup.seeds
-    unpruned = len(pruned) * runs_per_trial * setup.total_timesteps
+    unpruned = len(pruned) * setup.seeds * sum(setup.budget(e) for e in range(len(setup.envs)))
     lines = [f"# Study `{study.study_name}`", "",
-             f"`{setup.script}` on {', '.join(setup.envs)}, {setup.total_timesteps:,} env steps a run, seeds "
+             f"`{setup.script}` on {', '.join(setup.envs)}, {setup.budgets_text()} env steps a run, seeds "
              f"1-{setup.seeds}; storage `{label}`.", "", f"Objective: {setup.describe()}", "",
              f"Trials: **{len(complete)} complete, {len(pruned)} pruned, {len(failed)} failed** "
              f"({len(by_state[TrialState.RUNNING])} running, {len(by_state[TrialState.WAITING])} waiting).",
@@ -907,6 +1198,8 @@ def write_report(study, setup: Setup, label: str, out_dir: str) -> str:
         note = f" (retry of {t.user_attrs['retry_of']})" if "retry_of" in t.user_attrs else ""
         lines.append(f"| {t.number}{note} | {t.state.name.lower()} | {value} | {t.user_attrs.get('env_steps', 0):,} | "
                      f"`{t.user_attrs.get('flags', '') or '(defaults)'}` |")  # fmt: skip
+    lines += ["", "## Parameter importances", "", *importance_lines(study, len(complete))]
+    lines += ["", "## Intermediate values", "", *intermediate_lines(trials)]
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, f"{study.study_name}.md")
     try:
@@ -919,6 +1212,41 @@ def write_report(study, setup: Setup, label: str, out_dir: str) -> str:
     return path
 
 
+def importance_lines(study, complete: int) -> list[str]:
+    """Optuna's parameter importances (PED-ANOVA, its default) over the complete trials, where there are enough."""
+    import optuna
+
+    if complete < IMPORTANCE_MIN_TRIALS:
+        return [f"Too few complete trials to rank the parameters ({complete}; at least {IMPORTANCE_MIN_TRIALS})."]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "too few trials" and experimental warnings: the table says so itself
+            importances = optuna.importance.get_param_importances(study)
+    except (RuntimeError, ValueError) as e:
+        return [f"Parameter importances could not be computed: {e}"]
+    lines = ["How much each parameter decides whether a complete trial is among the best 10% "
+             "(`optuna.importance.get_param_importances`, PED-ANOVA; they sum to 1; with fewer than 50 complete "
+             "trials the best 10% are a handful: a hint, not a measurement).", "",
+             "| parameter | importance |", "|---|---|"]  # fmt: skip
+    return lines + [f"| {name} | {value:.3f} |" for name, value in importances.items()]
+
+
+def intermediate_lines(trials) -> list[str]:
+    """What the pruner saw: each trial's objective at each checkpoint it reported."""
+    steps = sorted({step for t in trials for step in t.intermediate_values})
+    if not steps:
+        return ["No trial reported a checkpoint (no run had ended an episode by one)."]
+    lines = ["The objective at each checkpoint (env steps; with several budgets, that fraction of the mean "
+             "budget); a pruned trial's row ends where it was pruned.", "",
+             "| trial | state | " + " | ".join(f"{s:,}" for s in steps) + " |",
+             "|---|---|" + "---|" * len(steps)]  # fmt: skip
+    for t in trials:
+        if t.intermediate_values:
+            cells = [f"{t.intermediate_values[s]:.4g}" if s in t.intermediate_values else "" for s in steps]
+            lines.append(f"| {t.number} | {t.state.name.lower()} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def per_run_text(setup: Setup, run: dict) -> str:
     if setup.targets:
         return f"{run['solved_at']:,} steps" if run["solved_at"] is not None else "never"
@@ -926,14 +1254,15 @@ def per_run_text(setup: Setup, run: dict) -> str:
 
 
 def plot(study, setup: Setup, path: str) -> str:
-    """Objective per trial (pruned trials at their last reported value) and the best so far."""
+    """Left: the objective per trial (pruned trials at their last reported value) and the best so far. Right: the
+    intermediate values, what the pruner compared."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from optuna.trial import TrialState
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, (ax, curves) = plt.subplots(1, 2, figsize=(13, 4.5))
     trials = study.get_trials(deepcopy=False)
     done = [t for t in trials if t.state == TrialState.COMPLETE]
     cut = [t for t in trials if t.state == TrialState.PRUNED and t.intermediate_values]
@@ -947,12 +1276,20 @@ def plot(study, setup: Setup, path: str) -> str:
         xs.append(t.number)
         ys.append(best)
     ax.step(xs, ys, where="post", color="C1", label="best so far")
+    objective = "env steps to target, lower is better" if setup.targets else "higher is better"
     ax.set_xlabel("trial")
-    ax.set_ylabel("objective (" + ("env steps to target, lower is better" if setup.targets else "higher is better")
-                  + ")")  # fmt: skip
-    ax.set_title(f"{study.study_name}: {setup.script} on {', '.join(setup.envs)}")
+    ax.set_ylabel(f"objective ({objective})")
+    ax.set_title(f"{study.study_name}: {setup.script} on {', '.join(setup.envs)}", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend()
+    for t in done + cut:
+        steps = sorted(t.intermediate_values)
+        style = {"color": "C0", "alpha": 0.6} if t.state == TrialState.COMPLETE else {"color": "gray", "ls": "--"}
+        curves.plot(steps, [t.intermediate_values[s] for s in steps], marker=".", lw=1, **style)
+    curves.set_xlabel("env steps (checkpoint)")
+    curves.set_ylabel("objective so far")
+    curves.set_title("intermediate values: complete (blue), pruned (gray, dashed)", fontsize=10)
+    curves.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -966,11 +1303,11 @@ def resolve(opts: argparse.Namespace) -> tuple[Setup, list[dict]]:
     """Check everything the command says before anything runs; the study's setup and the trials to enqueue."""
     enqueue: list[dict] = []
     if opts.grid:
-        if opts.script or opts.env or opts.target or opts.space or opts.fixed or opts.compare:
-            fail("--grid report sets --script, --env, --target, --space and --fixed itself")
+        if opts.script or opts.env or opts.target or opts.space or opts.fixed or opts.compare or opts.enqueue:
+            fail("--grid report sets --script, --env, --target, --space, --fixed and the trials itself")
         fixed, budget, grid_space, enqueue = report_grid()
         opts.script, opts.env, opts.target, opts.fixed = "ppo_discrete.py", ["CartPole-v1"], [500.0], shlex.join(fixed)
-        opts.total_timesteps = opts.total_timesteps or budget
+        opts.total_timesteps = opts.total_timesteps or [budget]
     if opts.script not in SCRIPTS:
         fail(f"unknown script {opts.script!r}: use --script {' or --script '.join(SCRIPTS)}")
     if not opts.env:
@@ -986,19 +1323,24 @@ def resolve(opts: argparse.Namespace) -> tuple[Setup, list[dict]]:
     for name, values in (("--target", opts.target), ("--reference", opts.reference)):
         if values and len(values) != len(opts.env):
             fail(f"{name} takes one value per --env ({len(opts.env)}), got {len(values)}")
+    budgets = opts.total_timesteps or [100_000]
+    if len(budgets) not in (1, len(opts.env)):
+        fail(f"--total-timesteps takes one value, or one per --env ({len(opts.env)}), got {len(budgets)}")
     if opts.seeds < 1 or opts.workers < 1 or (opts.trials is not None and opts.trials < 0) or opts.heartbeat < 1:
         fail("--seeds, --workers and --heartbeat must be >= 1 and --trials >= 0")
-    budget = opts.total_timesteps or 100_000
-    if budget < CHECKPOINTS:
+    if opts.run_timeout is not None and not opts.run_timeout > 0:
+        fail("--run-timeout must be > 0 seconds")
+    if min(budgets) < CHECKPOINTS:
         fail(f"--total-timesteps must be at least {CHECKPOINTS}")
+    budget = budgets[0] if len(set(budgets)) == 1 else budgets  # one for all is stored as one number
     if opts.no_prune or opts.grid or opts.compare:  # a grid or a comparison is an experiment, not a search
         opts.pruner = "none"
     if not re.fullmatch(r"median|none|threshold:[-+]?[\d.]+(e[-+]?\d+)?", opts.pruner):
         fail(f"--pruner {opts.pruner!r}: use median, none or threshold:X")
 
     if opts.compare:
-        if opts.space:
-            fail("--compare and --space do not go together: --compare's flag sets are the trials")
+        if opts.space or opts.enqueue:
+            fail("--compare goes with neither --space nor --enqueue: its flag sets are the trials")
         params, enqueue = [Param("flags", "choice", tuple(opts.compare))], [{"flags": s} for s in opts.compare]
     elif opts.grid:
         params = [Param(name, kind, tuple(args)) for name, kind, args in grid_space]
@@ -1036,8 +1378,8 @@ def resolve(opts: argparse.Namespace) -> tuple[Setup, list[dict]]:
     for flag in ("num-envs", "num-steps"):
         if f"--{flag}" in fixed[:-1]:
             largest[flag] = int(fixed[fixed.index(f"--{flag}") + 1])
-    if len(largest) == 2 and largest["num-envs"] * largest["num-steps"] > budget:
-        fail(f"--total-timesteps {budget} is less than the largest rollout the space can sample, "
+    if len(largest) == 2 and largest["num-envs"] * largest["num-steps"] > min(budgets):
+        fail(f"--total-timesteps {min(budgets)} is less than the largest rollout the space can sample, "
              f"{largest['num-envs']} x {largest['num-steps']}: raise it, or narrow --space")  # fmt: skip
 
     references = None
@@ -1046,8 +1388,12 @@ def resolve(opts: argparse.Namespace) -> tuple[Setup, list[dict]]:
         if None in references:
             missing = opts.env[references.index(None)]
             fail(f"{missing} has no reward_threshold to normalize its return by: give --reference, one per --env")
+    if opts.enqueue:
+        defaults = script_defaults(opts.script)
+        enqueue = [enqueued_params(flag_set, params, defaults) for flag_set in opts.enqueue]
     setup = Setup(opts.script, list(opts.env), opts.target, budget, opts.seeds,
-                  [[p.name, p.kind, list(p.args)] for p in params], shlex.join(fixed), references)  # fmt: skip
+                  [[p.name, p.kind, list(p.args)] for p in params], shlex.join(fixed), references,
+                  enqueue=opts.enqueue)  # fmt: skip
     return setup, enqueue
 
 
@@ -1057,9 +1403,9 @@ def interrupt(signum, frame):
 
 def main() -> None:
     opts = parse_args()
-    setup, enqueue = (None, []) if opts.report and not opts.script else resolve(opts)
+    setup, enqueue = (None, []) if (opts.report or opts.delete_study) and not opts.script else resolve(opts)
     if setup is None and not opts.study:
-        fail("--report needs --study (or the study's --script and --env)")
+        fail(f"{'--report' if opts.report else '--delete-study'} needs --study (or the study's --script and --env)")
     default_name = "report-grid" if opts.grid else setup and f"{setup.script[:-3]}-{'-'.join(setup.envs)}"
     name = opts.study or default_name
     storage_spec = opts.storage or os.environ.get("TUNE_STORAGE") or os.path.join(RESULTS, f"{name}.journal")
@@ -1072,37 +1418,55 @@ def main() -> None:
             fail("--storage is neither a database URL (dialect+driver://user@host/database) nor a file path")
         SECRETS.update(p for p in (password, os.environ.get("PGPASSWORD")) if p)
     label = storage_label(storage_spec)
-    if opts.report and "://" not in storage_spec and not os.path.exists(storage_spec):
+    if (opts.report or opts.delete_study) and "://" not in storage_spec and not os.path.exists(storage_spec):
         fail(f"no journal file {label}: give the study's --storage")
+    # The command that removes a study left without its configuration ($TUNE_STORAGE, if used, stays as it is).
+    storage_flag = ["--storage", storage_label(opts.storage)] if opts.storage else []
+    remove = shlex.join(["python", "benchmark/tune.py", "--study", name, *storage_flag, "--delete-study"])
 
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-    # We record heartbeats ourselves (see work()); Optuna warns about them outside Study.optimize.
+    # We record heartbeats ourselves (see Worker.beat); Optuna warns about them outside Study.optimize.
     warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
     try:
         storage = open_storage(storage_spec, opts.heartbeat)
     except Exception as e:
         fail(f"cannot open storage {label}: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}")
 
+    if opts.delete_study:
+        delete_study(storage, name, label)
+        return
     if opts.report:
         try:
             study = optuna.load_study(study_name=name, storage=storage)
         except KeyError:
             names = optuna.get_all_study_names(storage)
             fail(f"no study {name!r} in {label}" + (f" (it has {', '.join(names)})" if names else ""))
-        path = write_report(study, stored_setup(study), label, opts.out)
+        path = write_report(study, stored_setup(study, remove), label, opts.out)
         with open(path) as f:
             say(f.read())
         say(f"written: {path} and its .png")
         return
 
-    study, setup = open_study(storage, name, setup, enqueue, opts.pruner)
+    me = worker_identity()
+    study, setup = open_study(storage, name, setup, enqueue, opts.pruner, me, remove)
     signal.signal(signal.SIGTERM, interrupt)
     say(f"study {name!r} in {label}, {setup.script} on {', '.join(setup.envs)}: {setup.describe()}")
-    trials = opts.trials if opts.trials is not None else len(enqueue) or 20
-    work(study, storage, setup, trials, opts.workers, opts.heartbeat)
+    trials = opts.trials if opts.trials is not None else (len(enqueue) if opts.grid or opts.compare else 20)
+    try:
+        Worker(study, storage, setup, trials, opts.workers, opts.heartbeat, opts.run_timeout, me).run()
+    except KeyboardInterrupt:
+        say("interrupted")
+        sys.exit(130)
+    except Stop as e:
+        fail(str(e), code=1)
+    except Exception as e:  # cleaned up by Worker.run: one line, where it happened, no traceback
+        where = traceback.extract_tb(e.__traceback__)[-1]
+        text = (str(e).strip().splitlines() or [""])[0]
+        fail(f"{type(e).__name__}{': ' + text if text else ''} (at {os.path.basename(where.filename)}:"
+             f"{where.lineno}); this worker stopped", code=1)  # fmt: skip
 
 
 if __name__ == "__main__":
