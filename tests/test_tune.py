@@ -1,10 +1,13 @@
 """benchmark/tune.py with real storages and real processes: a journal file shared by two workers, a PostgreSQL
-server started here, a worker killed mid-trial, a pruned trial's processes, bad input. Tiny CartPole budgets."""
+server started here, a worker killed or paused mid-trial, an error mid-trial, a hung run, a pruned trial's
+processes, a study left without its configuration, bad input. Tiny CartPole budgets."""
 
 import glob
+import importlib.util
 import os
 import re
 import secrets
+import shlex
 import shutil
 import signal
 import socket
@@ -29,10 +32,14 @@ TINY = ["--script", "ppo_discrete.py", "--env", "CartPole-v1", "--total-timestep
 class Worker:
     """One `tune.py` process, its stdout and stderr in a file that the test reads while it runs."""
 
-    def __init__(self, tmp_path, name: str, *args: str, env: dict | None = None):
+    def __init__(self, tmp_path, name: str, *args: str, env: dict | None = None, prelude: str | None = None):
         self.log = tmp_path / f"{name}.log"
+        # prelude: Python run in the worker's process first (to inject a fault), then tune.py as __main__
+        then = "sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+        start = ["-c", f"import runpy, sys\n{prelude}\n{then}"]
         with open(self.log, "w") as out:
-            self.proc = subprocess.Popen([sys.executable, TUNE, *args], stdout=out, stderr=subprocess.STDOUT, cwd=ROOT,
+            self.proc = subprocess.Popen([sys.executable, *(start if prelude else []), TUNE, *args], cwd=ROOT,
+                                         stdout=out, stderr=subprocess.STDOUT,
                                          env={**os.environ, "TMPDIR": str(tmp_path), **(env or {})})  # fmt: skip
 
     def text(self) -> str:
@@ -78,6 +85,19 @@ def run_dirs(tmp_path) -> list[str]:
     return glob.glob(str(tmp_path / "ppo_tune_*"))
 
 
+def journal_study(journal: str, name: str):
+    return optuna.load_study(study_name=name, storage=optuna.storages.JournalStorage(
+        optuna.storages.journal.JournalFileBackend(journal)))  # fmt: skip
+
+
+def load_tune():
+    """benchmark/tune.py as a module, for what needs no process: the report, the search space, one worker's steps."""
+    spec = importlib.util.spec_from_file_location("tune", TUNE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def by_state(study) -> dict[str, list]:
     out = {s: [] for s in ("COMPLETE", "PRUNED", "FAIL", "RUNNING", "WAITING")}
     for t in study.get_trials(deepcopy=False):
@@ -108,21 +128,38 @@ def check_finished(study, workers: list[Worker], trials: int, killed: Worker | N
 
 
 def test_two_workers_share_a_journal(tmp_path):
+    """Also --enqueue: the defaults and a flag set (its learning rate above the range, moved to the top) run as the
+    first trials, the sampler's after them, and the same command run again enqueues nothing. And the report's
+    intermediate values (with 4 complete trials, too few for importances)."""
     journal = str(tmp_path / "j.journal")
-    args = [*TINY, "--study", "j", "--storage", journal, "--trials", "4", "--workers", "1"]
+    args = [*TINY, "--study", "j", "--storage", journal, "--trials", "4", "--workers", "1",
+            "--enqueue", "", "--learning-rate 1 --num-minibatches 2"]  # fmt: skip
     a, b = Worker(tmp_path, "a", *args), Worker(tmp_path, "b", *args)
     a.finish(), b.finish()
-    study = optuna.load_study(study_name="j", storage=optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(journal)))  # fmt: skip
+    study = journal_study(journal, "j")
     check_finished(study, [a, b], 4)
     assert a.started_trials() and b.started_trials()  # both took part
     assert not run_dirs(tmp_path)
+    assert "--learning-rate 1 is outside the searched 0.0001 to 0.003: it runs with 0.003" in a.text() + b.text()
+    trials = study.get_trials()
+    first = [{"learning-rate": 0.0025, "num-minibatches": "4"}, {"learning-rate": 0.003, "num-minibatches": "2"}]
+    assert [t.params for t in trials[:2]] == first  # ppo_discrete.py's defaults, then the flag set
+    assert trials[0].user_attrs["flags"] == "--learning-rate 0.0025 --num-minibatches 4"
+    assert all(t.params not in first for t in trials[2:])  # sampled
+    again = subprocess.run([sys.executable, TUNE, *args], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert again.returncode == 0 and "this worker is done" in again.stdout, again.stderr
+    assert len(journal_study(journal, "j").get_trials()) == len(trials)  # resumed: nothing enqueued twice
     report = subprocess.run([sys.executable, TUNE, "--study", "j", "--storage", journal, "--report", "--out",
                              str(tmp_path)], capture_output=True, text=True, cwd=ROOT)  # fmt: skip
     assert report.returncode == 0, report.stderr
     md = (tmp_path / "j.md").read_text()
-    for t in study.get_trials():
+    for t in trials:
         assert f"| {t.number} | complete |" in md
+        # its row of the intermediate values: what the pruner saw at each checkpoint
+        assert f"| {t.number} | complete | " + " | ".join(f"{v:.4g}" for _, v in sorted(
+            t.intermediate_values.items())) + " |" in md  # fmt: skip
+    assert "| trial | state | 204 | 409 | 614 |" in md  # checkpoints at 10%, 20%, ... of 2,048
+    assert "Too few complete trials to rank the parameters (4; at least 10)" in md
     assert "python ppo_discrete.py --env CartPole-v1 --seed 1 --total-timesteps 2048" in md
     assert "4 complete, 0 pruned, 0 failed" in md or "5 complete, 0 pruned, 0 failed" in md
     assert (tmp_path / "j.png").stat().st_size > 1000
@@ -142,9 +179,7 @@ def test_killed_worker_journal(tmp_path):
     wait_dead(a.run_pids())  # its runs got SIGKILL when it died (PR_SET_PDEATHSIG)
     out = b.finish()
     assert "died; marked failed and queued to run again" in out
-    study = optuna.load_study(study_name="k", storage=optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(journal)))  # fmt: skip
-    check_finished(study, [a, b], 3, killed=a)
+    check_finished(journal_study(journal, "k"), [a, b], 3, killed=a)
     assert not run_dirs(tmp_path)
 
 
@@ -164,9 +199,7 @@ def test_pruned_trial_leaves_nothing(tmp_path):
     w.finish()
     wait_dead(w.run_pids(), timeout=1)
     assert not run_dirs(tmp_path)
-    study = optuna.load_study(study_name="p", storage=optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(journal)))  # fmt: skip
-    for t in study.get_trials():
+    for t in journal_study(journal, "p").get_trials():
         assert t.state.name == "PRUNED"
         assert max(t.intermediate_values) == 12000  # checkpoint 3 of 10: the first after the 25% warmup
         runs = t.user_attrs["runs"]
@@ -282,10 +315,246 @@ def test_killed_worker_postgresql(tmp_path, postgres):
     a.proc.wait()
     wait_dead(a.run_pids())
     out = b.finish()
-    assert "died; marked failed and queued to run again" in out
+    assert f"{a.proc.pid} stopped (dead, paused, or cut off from the database); marked failed and queued" in out
     study = optuna.load_study(study_name="pgkill", storage=postgres["url"])
     check_finished(study, [a, b], 3, killed=a)
     check_no_password(postgres, a.text(), out)
+
+
+def environ(pid: int) -> str:
+    with open(f"/proc/{pid}/environ", "rb") as f:
+        return f.read().decode(errors="replace")
+
+
+def test_paused_worker_postgresql(tmp_path, postgres):
+    """SIGSTOP a worker mid-trial for longer than 2 x --heartbeat while another one runs: the other fails its trial,
+    saying its heartbeat stopped, and queues it again; the paused worker, continued, drops that trial in one line,
+    stops its runs and goes on with the study. Neither worker's runs get the database URL or password in their
+    environment (one worker has them in TUNE_STORAGE, the other in PGPASSWORD)."""
+    args = [*TINY, "--total-timesteps", "4096", "--study", "pgpause", "--trials", "2", "--heartbeat", "1"]
+    a = Worker(tmp_path, "a", *args, env={"TUNE_STORAGE": postgres["bare"], "PGPASSWORD": postgres["password"]})
+    match = a.wait_for(r"trial (\d+): CartPole-v1 seed 1 started \(pid (\d+)\)")
+    paused, envs = int(match.group(1)), [environ(int(match.group(2)))]  # a run lives 2 s or more: torch's import
+    a.proc.send_signal(signal.SIGSTOP)
+    try:
+        b = Worker(tmp_path, "b", *args, env={"TUNE_STORAGE": postgres["url"]})
+        b.wait_for(rf"trial {paused}: the heartbeat of its worker \S+:{a.proc.pid} stopped \(dead, paused, or cut off "
+                   r"from the database\); marked failed and queued to run again")  # fmt: skip
+        envs.append(environ(int(b.wait_for(r"seed 1 started \(pid (\d+)\)").group(1))))
+    finally:
+        a.proc.send_signal(signal.SIGCONT)
+    out_a, out_b = a.finish(), b.finish()
+    assert f"trial {paused} was failed by another worker while this one was paused; its result is dropped" in out_a
+    assert "Traceback" not in out_a and "died" not in out_b
+    wait_dead(a.run_pids(), timeout=1)
+    assert not run_dirs(tmp_path)
+    study = optuna.load_study(study_name="pgpause", storage=postgres["url"])
+    states = by_state(study)
+    assert [t.number for t in states["FAIL"]] == [paused] and not states["RUNNING"] and not states["WAITING"]
+    (retried,) = [t for t in study.get_trials() if t.user_attrs.get("retry_of") == paused]
+    assert retried.state.name == "COMPLETE" and retried.user_attrs["worker"]["pid"] == b.proc.pid
+    assert 2 <= len(states["COMPLETE"]) <= 3
+    for env in envs:
+        assert "PATH=" in env and postgres["password"] not in env and "TUNE_STORAGE" not in env
+        assert "PGPASSWORD" not in env
+    check_no_password(postgres, out_a, out_b)
+
+
+# %% Faults on one machine
+
+# Trial.report raises: an error mid-trial, its runs going, as a bug or a lost storage would raise one.
+FAULT = """import optuna.trial
+def report(self, value, step):
+    raise RuntimeError("injected fault")
+optuna.trial.Trial.report = report"""
+
+
+def test_error_mid_trial_leaves_nothing(tmp_path):
+    """Any exception in the worker: its runs killed, their directories removed, its trial failed and queued again,
+    and the error in one line (exit 1, no traceback)."""
+    journal = str(tmp_path / "e.journal")
+    w = Worker(tmp_path, "e", *TINY, "--study", "e", "--storage", journal, "--trials", "2", "--workers", "2",
+               prelude=FAULT)  # fmt: skip
+    assert w.proc.wait(90) == 1, w.text()
+    lines = w.text().strip().splitlines()
+    error = r"tune.py: error: RuntimeError: injected fault \(at <string>:\d+\); this worker stopped"
+    assert re.fullmatch(error, lines[-1]), lines[-1]
+    assert "Traceback" not in w.text()
+    assert "trial 0: its worker stopped on an error (RuntimeError); marked failed and queued to run again" in lines
+    assert len(w.run_pids()) == 2
+    wait_dead(w.run_pids(), timeout=1)
+    assert not run_dirs(tmp_path)
+    states = by_state(journal_study(journal, "e"))
+    (failed,), (queued,) = states["FAIL"], states["WAITING"]
+    assert failed.number == 0 and queued.user_attrs["retry_of"] == 0
+    assert not states["RUNNING"] and not states["COMPLETE"]
+
+
+def test_hung_run_fails_its_trial(tmp_path):
+    """A run that stops making progress (SIGSTOP from outside: alive, no output, no exit) is stopped at
+    --run-timeout and fails its trial, with a line that says so; the worker goes on."""
+    journal = str(tmp_path / "h.journal")
+    w = Worker(tmp_path, "h", *TINY, "--seeds", "1", "--study", "h", "--storage", journal, "--trials", "1",
+               "--run-timeout", "4")  # fmt: skip
+    hung = int(w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))
+    os.kill(hung, signal.SIGSTOP)
+    w.wait_for(r"trial 0 failed: CartPole-v1 seed 1 ran past the run time limit, 4 s \(--run-timeout\), and is "
+               r"taken as hung\n", timeout=30)  # fmt: skip
+    wait_dead([hung], timeout=2)
+    w.wait_for(r"trial 1 started")  # the worker goes on
+    w.proc.send_signal(signal.SIGTERM)
+    assert w.proc.wait(30) == 130, w.text()
+    assert not run_dirs(tmp_path)
+    trial = journal_study(journal, "h").get_trials()[0]
+    assert trial.state.name == "FAIL" and "run time limit" in trial.user_attrs["error"]
+    assert trial.user_attrs["runs"][0]["ended"] == "stopped"
+
+
+def test_nan_objective_fails_and_counts(tmp_path):
+    """Without --target, a trial whose runs end no episode has a NaN objective: it fails as that (not as "failed
+    by another worker"), and three in a row stop the worker. MountainCar's episodes last 200 steps; each of 8 envs
+    takes 128."""
+    journal = str(tmp_path / "n.journal")
+    w = Worker(tmp_path, "n", "--script", "ppo_discrete.py", "--env", "MountainCar-v0", "--total-timesteps", "1024",
+               "--seeds", "1", "--space", "learning-rate=loguniform:1e-4:3e-3", "--fixed",
+               "--num-envs 8 --num-steps 32 --update-epochs 1", "--study", "n", "--storage", journal,
+               "--trials", "5")  # fmt: skip
+    assert w.proc.wait(120) == 1, w.text()
+    nan = "no episode ended in MountainCar-v0 seed 1: the objective is NaN"
+    assert [n for n in range(3) if f"trial {n} failed: {nan}" in w.text()] == [0, 1, 2]
+    assert "meanwhile" not in w.text() and "Traceback" not in w.text()
+    last = w.text().strip().splitlines()[-1]
+    assert last.startswith(f"tune.py: error: 3 trials in a row failed, the last with: {nan}"), last
+    states = by_state(journal_study(journal, "n"))
+    assert len(states["FAIL"]) == 3 and not any(states[s] for s in ("COMPLETE", "PRUNED", "RUNNING", "WAITING"))
+
+
+def test_total_timesteps_per_env(tmp_path):
+    """One budget per env: each run gets its own, checkpoints are fractions of each run's own budget (the trial is
+    pruned at 30%, after the 25% warmup: CartPole past 307 of 1,024 steps, Acrobot past 2,458 of 8,192), and a run that
+    misses the target costs twice its own budget."""
+    journal = str(tmp_path / "m.journal")
+    w = Worker(tmp_path, "m", "--script", "ppo_discrete.py", "--env", "CartPole-v1", "Acrobot-v1", "--target", "500",
+               "-100", "--total-timesteps", "1024", "8192", "--seeds", "1", "--study", "m", "--storage", journal,
+               "--space", "learning-rate=loguniform:1e-4:3e-3", "--fixed",
+               "--num-envs 2 --num-steps 64 --update-epochs 2", "--trials", "1", "--pruner", "threshold:1")  # fmt: skip
+    w.finish()
+    study = journal_study(journal, "m")
+    assert study.user_attrs["config"]["total_timesteps"] == [1024, 8192]
+    (trial,) = study.get_trials()
+    assert trial.state.name == "PRUNED"
+    # reported at 10%, 20%, 30% of the mean budget; no run can reach its target: (2 x 1,024 + 2 x 8,192) / 2
+    assert trial.intermediate_values == {460: 9216.0, 921: 9216.0, 1382: 9216.0}
+    cartpole, acrobot = trial.user_attrs["commands"]
+    assert "--env CartPole-v1 --seed 1 --total-timesteps 1024" in cartpole
+    assert "--env Acrobot-v1 --seed 1 --total-timesteps 8192" in acrobot
+    steps = {r["env"]: r["env_steps"] for r in trial.user_attrs["runs"]}
+    # CartPole's short run may end within one poll; Acrobot's episodes end every 1,000 steps (2 envs x 500), so
+    # judged at 30% of a budget not its own it would stop at 1,000 or 2,000
+    assert 307 <= steps["CartPole-v1"] <= 1024 and 2458 <= steps["Acrobot-v1"] < 8192, steps
+
+
+def test_study_left_without_configuration(tmp_path):
+    """A study whose creating worker died before storing its configuration (it had enqueued a trial) is refused in
+    one line that gives the command removing it; that command removes it, and the first command then makes it
+    anew. A study with its configuration is not removed so."""
+    journal = str(tmp_path / "o.journal")
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(journal))
+    study = optuna.create_study(study_name="o", storage=storage, direction="maximize")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    study.set_user_attr("creator", {"host": socket.gethostname(), "pid": int(dead.stdout), "start": "0"})
+    study.enqueue_trial({"learning-rate": 1e-3})
+    command = [sys.executable, TUNE, *TINY, "--study", "o", "--storage", journal, "--trials", "0"]
+    out = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    creator = f"{socket.gethostname()}:{dead.stdout.strip()}"
+    orphan = f"study 'o' has no tune.py configuration (its creating worker {creator} died before storing it): remove"
+    assert orphan in out.stderr, out.stderr
+    remove = shlex.split(re.search(r"remove it with `([^`]+)`", out.stderr).group(1))
+    assert remove[:2] == ["python", "benchmark/tune.py"] and remove[-1] == "--delete-study"
+    removed = subprocess.run([sys.executable, *remove[1:]], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert removed.returncode == 0 and "study 'o' removed" in removed.stdout, removed.stderr
+    out = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    study = journal_study(journal, "o")
+    assert study.user_attrs["config"]["seeds"] == 2 and not study.get_trials()
+    again = subprocess.run([sys.executable, *remove[1:]], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert again.returncode == 2 and "has its configuration" in again.stderr
+
+
+# %% In one process: the report, the search space, a worker's steps
+
+
+def test_report_importances_and_intermediate_values(tmp_path):
+    """The report ranks the parameters by Optuna's importances once there are 10 complete trials (here the
+    objective follows the learning rate only), says there are too few before, and lists every trial's
+    intermediate values, a pruned one's ending where it was pruned."""
+    tune = load_tune()
+    setup = tune.Setup("ppo_discrete.py", ["CartPole-v1"], None, 1000, 2,
+                       [["learning-rate", "loguniform", [1e-4, 1e-2]], ["num-minibatches", "choice", ["1", "2", "4"]]],
+                       "")  # fmt: skip
+    lr = optuna.distributions.FloatDistribution(1e-4, 1e-2, log=True)
+    mb = optuna.distributions.CategoricalDistribution(["1", "2", "4"])
+    study = optuna.create_study(study_name="r", direction="maximize")
+    for i in range(12):
+        rate = 1e-4 * 100 ** (i / 11)
+        study.add_trial(optuna.trial.create_trial(
+            params={"learning-rate": rate, "num-minibatches": "124"[i % 3]}, distributions={"learning-rate": lr,
+            "num-minibatches": mb}, value=100 * rate, intermediate_values={100: rate, 200: 2 * rate}))  # fmt: skip
+        if i == 2:
+            md = (tmp_path / f"{tune.write_report(study, setup, 'memory', str(tmp_path))}").read_text()
+            assert "Too few complete trials to rank the parameters (3; at least 10)." in md
+    study.add_trial(optuna.trial.create_trial(params={"learning-rate": 1e-4, "num-minibatches": "1"}, distributions={
+        "learning-rate": lr, "num-minibatches": mb}, state=optuna.trial.TrialState.PRUNED,
+        intermediate_values={100: -5.0}))  # fmt: skip
+    md = open(tune.write_report(study, setup, "memory", str(tmp_path))).read()
+    table = re.search(r"\| parameter \| importance \|\n\|---\|---\|\n((?:\|.*\n)+)", md).group(1)
+    ranked = re.findall(r"\| (\S+) \| ([\d.]+) \|", table)
+    assert [name for name, _ in ranked] == ["learning-rate", "num-minibatches"]
+    assert float(ranked[0][1]) > 0.5
+    assert "| trial | state | 100 | 200 |" in md
+    assert f"| 11 | complete | {1e-2:.4g} | {2e-2:.4g} |" in md and "| 12 | pruned | -5 |  |" in md
+    assert (tmp_path / "r.png").stat().st_size > 1000
+
+
+def test_log1m_space():
+    """`gamma=log1m:0.98:0.9995` samples 1 - gamma log-uniformly (half of the draws above 1 - sqrt(0.02 x 0.0005),
+    where a uniform gamma would put 14%), gives the run 4 digits of 1 - gamma, maps a flag's gamma to Optuna's
+    value and back, and is both default spaces' gamma."""
+    tune = load_tune()
+    p = tune.parse_param("gamma=log1m:0.98:0.9995")
+    assert p.key == "1-gamma" and p.args == (0.98, 0.9995)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    gammas = []
+    for _ in range(400):
+        trial = study.ask()
+        gammas.append(float(p.flags(p.suggest(trial))[1]))
+        study.tell(trial, 0.0)
+    assert all(0.98 <= g <= 0.9995 for g in gammas)
+    assert 0.4 < sum(g > 1 - (0.02 * 0.0005) ** 0.5 for g in gammas) / len(gammas) < 0.6
+    assert study.trials[0].distributions["1-gamma"] == optuna.distributions.FloatDistribution(0.0005, 0.02, log=True)
+    assert p.flags(0.001234) == ["--gamma", "0.998766"]
+    assert p.value_of(["0.99"], "test") == 0.01 and p.flags(p.value_of(["0.99"], "test")) == ["--gamma", "0.99"]
+    for space in tune.DEFAULT_SPACES.values():
+        assert "gamma=log1m:0.98:0.9995" in space
+
+
+def test_worker_tell_after_another_worker_failed_the_trial(tmp_path):
+    """One step of the worker on its own: a trial that another worker failed between this one's last look and its
+    study.tell is not told over (nor counted as this worker's), and the worker drops it."""
+    tune = load_tune()
+    space = [["learning-rate", "float", [1e-4, 1e-3]]]
+    setup = tune.Setup("ppo_discrete.py", ["CartPole-v1"], None, 1000, 1, space, "")
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(tmp_path / "t.journal")))
+    study = optuna.create_study(study_name="t", storage=storage, direction="maximize")
+    me = tune.worker_identity()
+    worker = tune.Worker(study, storage, setup, 1, 1, 60, None, me)
+    tr = worker.new_trial()
+    assert worker.active == [tr]
+    storage.set_trial_state_values(tr.trial._trial_id, optuna.trial.TrialState.FAIL)  # the other worker
+    with pytest.raises(optuna.exceptions.UpdateFinishedTrialError):
+        worker.tell(tr, optuna.trial.TrialState.PRUNED)
+    assert worker.active == [] and study.get_trials()[0].state.name == "FAIL"
 
 
 # %% Bad input
@@ -321,6 +590,13 @@ BAD = {
     "bad space range": ([*TINY[:8], "--space", "learning-rate=loguniform:0:1e-3"], "LO > 0"),
     "unknown flag": ([*TINY[:8], "--space", "learning-rat=float:1e-4:1e-3"], "has no flag --learning-rat"),
     "report, no study": (["--report", "--study", "nope"], "no study 'nope'"),
+    "log1m up to 1": ([*TINY[:8], "--space", "gamma=log1m:0.9:1"], "log1m samples 1 - value on a log scale"),
+    "budgets per env": (
+        ["--script", "ppo_discrete.py", "--env", "CartPole-v1", "Acrobot-v1", "--total-timesteps", "1", "2", "3"],
+        "--total-timesteps takes one value, or one per --env (2), got 3",
+    ),
+    "enqueue unsearched": ([*TINY, "--enqueue", "--gamma 0.9"], "--gamma is not searched (--space)"),
+    "enqueue no choice": ([*TINY, "--enqueue", "--num-minibatches 3"], "not one of the searched choices 1,2,4"),
 }
 
 
