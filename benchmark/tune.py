@@ -11,6 +11,8 @@ Usage:
     python benchmark/tune.py --grid report --seeds 5 --workers 2   # the report's Tables 1-2 grid as one study
     python benchmark/tune.py --script ppo_discrete.py --env CartPole-v1 --target 500 --seeds 8 \
         --compare "" "--num-envs 4 --num-steps 128"       # fixed flag sets side by side (what sweep.py did)
+    python benchmark/tune.py --script ppo_discrete.py --env CartPole-v1 Acrobot-v1 --target 500 -100 \
+        --total-timesteps 50000 200000 --enqueue ""       # a budget per env; the defaults as the first trial
 
 A trial is one set of flags. It runs the real script once per seed, `python ppo_discrete.py --env E --seed s
 --total-timesteps B --eval-episodes 0 ...` exactly as a user would type it, up to --workers processes at a
@@ -603,18 +605,17 @@ def stored_setup(study, remove: str, wait: bool = False) -> Setup:
     """The study's configuration; with `wait`, for up to 30 s while its creator writes it. A study left without
     one (its creator died first, or another tool made it) is refused with the command that removes it."""
     deadline = time.time() + (30 if wait else 0)
-    creator = None
     while "config" not in study.user_attrs:
         creator = study.user_attrs.get("creator")
         if creator and creator["host"] == socket.gethostname() and not alive(creator["pid"], creator["start"]):
-            break  # it died before storing it: no point waiting
+            why = f"its creating worker {creator['host']}:{creator['pid']} died before storing it"
+            break  # no point waiting
         if time.time() >= deadline:
+            why = f"{'none after 30 s: ' if wait else ''}its creator died before storing it, or another tool made it"
             break
         time.sleep(0.5)
     else:
         return Setup(**study.user_attrs["config"])
-    why = (f"its creating worker {creator['host']}:{creator['pid']} died before storing it" if creator
-           else "its creating worker died before storing it, or another tool made it")  # fmt: skip
     fail(f"study {study.study_name!r} has no tune.py configuration ({why}): remove it with `{remove}` and run "
          "this command again")  # fmt: skip
 
