@@ -40,6 +40,7 @@ trials again; a run past --run-timeout is taken as hung and fails its trial.
 """
 
 import argparse
+import contextlib
 import ctypes
 import datetime
 import decimal
@@ -1039,6 +1040,7 @@ class Worker:
     def new_trial(self) -> TrialRun | None:
         """A trial, if the study needs one (asked at most every 5 s once it did not), after failing the dead
         workers' trials (they may be run again first)."""
+        import optuna
         from optuna.trial import TrialState
 
         if time.time() < self.next_check:
@@ -1055,8 +1057,12 @@ class Worker:
             self.beats[trial.number] = time.time()
         try:
             tr = TrialRun(trial, self.setup, self.me, self.run_timeout)
+        except optuna.exceptions.UpdateFinishedTrialError:  # paused between ask() and its first attribute
+            say(f"trial {trial.number} was failed by another worker while this one was paused; its result is dropped")
+            return None
         except BaseException:
-            self.study.tell(trial, state=TrialState.FAIL)  # its flags could not be made: not worth a retry
+            with contextlib.suppress(Exception):  # its flags could not be made: failed, not worth a retry
+                self.study.tell(trial, state=TrialState.FAIL)
             raise
         self.active.append(tr)
         retried = trial.user_attrs.get("retry_of")

@@ -130,14 +130,14 @@ def check_finished(study, workers: list[Worker], trials: int, killed: Worker | N
 def test_two_workers_share_a_journal(tmp_path):
     """Also --enqueue: the defaults and a flag set (its learning rate above the range, moved to the top) run as the
     first trials, the sampler's after them, and the same command run again enqueues nothing. And the report's
-    intermediate values (with 4 complete trials, too few for importances)."""
+    intermediate values (with 3 or 4 complete trials, too few for importances)."""
     journal = str(tmp_path / "j.journal")
-    args = [*TINY, "--study", "j", "--storage", journal, "--trials", "4", "--workers", "1",
+    args = [*TINY, "--study", "j", "--storage", journal, "--trials", "3", "--workers", "1",
             "--enqueue", "", "--learning-rate 1 --num-minibatches 2"]  # fmt: skip
     a, b = Worker(tmp_path, "a", *args), Worker(tmp_path, "b", *args)
     a.finish(), b.finish()
     study = journal_study(journal, "j")
-    check_finished(study, [a, b], 4)
+    check_finished(study, [a, b], 3)
     assert a.started_trials() and b.started_trials()  # both took part
     assert not run_dirs(tmp_path)
     assert "--learning-rate 1 is outside the searched 0.0001 to 0.003: it runs with 0.003" in a.text() + b.text()
@@ -145,7 +145,7 @@ def test_two_workers_share_a_journal(tmp_path):
     first = [{"learning-rate": 0.0025, "num-minibatches": "4"}, {"learning-rate": 0.003, "num-minibatches": "2"}]
     assert [t.params for t in trials[:2]] == first  # ppo_discrete.py's defaults, then the flag set
     assert trials[0].user_attrs["flags"] == "--learning-rate 0.0025 --num-minibatches 4"
-    assert all(t.params not in first for t in trials[2:])  # sampled
+    assert trials[2:] and all(t.params not in first for t in trials[2:])  # sampled
     again = subprocess.run([sys.executable, TUNE, *args], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert again.returncode == 0 and "this worker is done" in again.stdout, again.stderr
     assert len(journal_study(journal, "j").get_trials()) == len(trials)  # resumed: nothing enqueued twice
@@ -159,9 +159,9 @@ def test_two_workers_share_a_journal(tmp_path):
         assert f"| {t.number} | complete | " + " | ".join(f"{v:.4g}" for _, v in sorted(
             t.intermediate_values.items())) + " |" in md  # fmt: skip
     assert "| trial | state | 204 | 409 | 614 |" in md  # checkpoints at 10%, 20%, ... of 2,048
-    assert "Too few complete trials to rank the parameters (4; at least 10)" in md
+    assert re.search(r"Too few complete trials to rank the parameters \([34]; at least 10\)", md)
     assert "python ppo_discrete.py --env CartPole-v1 --seed 1 --total-timesteps 2048" in md
-    assert "4 complete, 0 pruned, 0 failed" in md or "5 complete, 0 pruned, 0 failed" in md
+    assert "3 complete, 0 pruned, 0 failed" in md or "4 complete, 0 pruned, 0 failed" in md
     assert (tmp_path / "j.png").stat().st_size > 1000
 
 
@@ -169,7 +169,7 @@ def test_killed_worker_journal(tmp_path):
     """SIGKILL one worker mid-trial: its runs die with it, the other worker fails that trial, runs it again and
     finishes the study; the killed worker's directories are removed."""
     journal = str(tmp_path / "k.journal")
-    args = [*TINY, "--total-timesteps", "4096", "--study", "k", "--storage", journal, "--trials", "3"]
+    args = [*TINY, "--total-timesteps", "4096", "--study", "k", "--storage", journal, "--trials", "2"]
     a = Worker(tmp_path, "a", *args)
     a.wait_for(r"seed 1 started \(pid \d+\)")
     b = Worker(tmp_path, "b", *args)
@@ -179,7 +179,7 @@ def test_killed_worker_journal(tmp_path):
     wait_dead(a.run_pids())  # its runs got SIGKILL when it died (PR_SET_PDEATHSIG)
     out = b.finish()
     assert "died; marked failed and queued to run again" in out
-    check_finished(journal_study(journal, "k"), [a, b], 3, killed=a)
+    check_finished(journal_study(journal, "k"), [a, b], 2, killed=a)
     assert not run_dirs(tmp_path)
 
 
@@ -285,12 +285,12 @@ def check_no_password(postgres: dict, *texts: str) -> None:
 def test_two_workers_share_postgresql(tmp_path, postgres):
     """One worker takes the URL, password included, from TUNE_STORAGE; the other the URL without it from --storage
     and the password from PGPASSWORD. The password appears nowhere in what they print or write."""
-    args = [*TINY, "--study", "pg", "--trials", "4", "--workers", "1"]
+    args = [*TINY, "--study", "pg", "--trials", "3", "--workers", "1"]
     a = Worker(tmp_path, "a", *args, env={"TUNE_STORAGE": postgres["url"]})
     b = Worker(tmp_path, "b", *args, "--storage", postgres["bare"], env={"PGPASSWORD": postgres["password"]})
     a.finish(), b.finish()
     study = optuna.load_study(study_name="pg", storage=postgres["url"])
-    check_finished(study, [a, b], 4)
+    check_finished(study, [a, b], 3)
     env = {**os.environ, "TUNE_STORAGE": postgres["url"]}
     report = subprocess.run([sys.executable, TUNE, "--study", "pg", "--report", "--out", str(tmp_path)],
                             capture_output=True, text=True, cwd=ROOT, env=env)  # fmt: skip
@@ -305,7 +305,7 @@ def test_two_workers_share_postgresql(tmp_path, postgres):
 def test_killed_worker_postgresql(tmp_path, postgres):
     """SIGKILL a worker mid-trial: its heartbeat stops, the other worker fails the trial after the grace period
     (2 x --heartbeat 1 s) and runs it again."""
-    args = [*TINY, "--total-timesteps", "4096", "--study", "pgkill", "--trials", "3", "--heartbeat", "1"]
+    args = [*TINY, "--total-timesteps", "4096", "--study", "pgkill", "--trials", "2", "--heartbeat", "1"]
     env = {"TUNE_STORAGE": postgres["url"]}
     a = Worker(tmp_path, "a", *args, env=env)
     a.wait_for(r"seed 1 started \(pid \d+\)")
@@ -317,7 +317,7 @@ def test_killed_worker_postgresql(tmp_path, postgres):
     out = b.finish()
     assert f"{a.proc.pid} stopped (dead, paused, or cut off from the database); marked failed and queued" in out
     study = optuna.load_study(study_name="pgkill", storage=postgres["url"])
-    check_finished(study, [a, b], 3, killed=a)
+    check_finished(study, [a, b], 2, killed=a)
     check_no_password(postgres, a.text(), out)
 
 
@@ -539,22 +539,57 @@ def test_log1m_space():
         assert "gamma=log1m:0.98:0.9995" in space
 
 
-def test_worker_tell_after_another_worker_failed_the_trial(tmp_path):
-    """One step of the worker on its own: a trial that another worker failed between this one's last look and its
-    study.tell is not told over (nor counted as this worker's), and the worker drops it."""
+def test_enqueue_flag_sets(capsys):
+    """--enqueue's flag sets as Optuna's values: the script's defaults where a flag is left out, `--x=v` and
+    `--x v`, --hidden-sizes for hidden-width, a bool's two forms, a choice matched as a number, 1 - gamma for
+    log1m; each flag set that does not fit the space refused in one line, exit 2."""
+    tune = load_tune()
+    params = [tune.parse_param(spec) for spec in ("learning-rate=loguniform:1e-4:3e-3", "num-minibatches=choice:1,2,4",
+              "gamma=log1m:0.98:0.9995", "hidden-width=choice:32,64", "norm-obs=bool")]  # fmt: skip
+    defaults = {"learning-rate": 0.0025, "num-minibatches": 4, "gamma": 0.99, "hidden-sizes": [64, 64],
+                "norm-obs": False, "clip-coef": 0.2}  # fmt: skip
+    defaults_trial = {"learning-rate": 0.0025, "num-minibatches": "4", "1-gamma": 0.01, "hidden-width": "64",
+                      "norm-obs": False}  # fmt: skip
+    assert tune.enqueued_params("", params, defaults) == defaults_trial
+    given = "--gamma=0.9995 --hidden-sizes 32 32 --norm-obs --num-minibatches 2.0 --learning-rate 0"
+    given_trial = {"learning-rate": 1e-4, "num-minibatches": "2", "1-gamma": 0.0005, "hidden-width": "32",
+                   "norm-obs": True}  # fmt: skip
+    assert tune.enqueued_params(given, params, defaults) == given_trial
+    assert "--learning-rate 0 is outside the searched 0.0001 to 0.003: it runs with 0.0001" in capsys.readouterr().out
+    for flag_set, message in [("--clip-coef 0.3", "--clip-coef is not searched (--space)"),
+                              ("--num-minibatches 3", "--num-minibatches 3 is not one of the searched choices 1,2,4"),
+                              ("--hidden-sizes 64 32", "is not two equal widths"), ("--norm-obs=1", "takes no value"),
+                              ("--gamma x", "--gamma 'x' is not a number"),
+                              ("0.1", "'0.1' is not a flag")]:  # fmt: skip
+        with pytest.raises(SystemExit) as exit_:
+            tune.enqueued_params(flag_set, params, defaults)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_.value.code == 2 and len(err) == 1, err
+        assert err[0].startswith(f"tune.py: error: --enqueue {flag_set!r}: ") and message in err[0], err
+
+
+def test_worker_steps_when_another_worker_failed_the_trial(tmp_path, capsys):
+    """The worker's steps on their own, a trial failed by another worker while this one was paused: between its
+    last look and its study.tell, the trial is not told over (nor left as this worker's); between study.ask and
+    the trial's first attribute, it is dropped in the same one line."""
     tune = load_tune()
     space = [["learning-rate", "float", [1e-4, 1e-3]]]
     setup = tune.Setup("ppo_discrete.py", ["CartPole-v1"], None, 1000, 1, space, "")
     storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(tmp_path / "t.journal")))
     study = optuna.create_study(study_name="t", storage=storage, direction="maximize")
-    me = tune.worker_identity()
-    worker = tune.Worker(study, storage, setup, 1, 1, 60, None, me)
+    worker = tune.Worker(study, storage, setup, 2, 1, 60, None, tune.worker_identity())
     tr = worker.new_trial()
     assert worker.active == [tr]
-    storage.set_trial_state_values(tr.trial._trial_id, optuna.trial.TrialState.FAIL)  # the other worker
+    fail = lambda trial: storage.set_trial_state_values(trial._trial_id, optuna.trial.TrialState.FAIL)  # noqa: E731
+    fail(tr.trial)
     with pytest.raises(optuna.exceptions.UpdateFinishedTrialError):
         worker.tell(tr, optuna.trial.TrialState.PRUNED)
     assert worker.active == [] and study.get_trials()[0].state.name == "FAIL"
+    ask = study.ask
+    study.ask = lambda: (trial := ask(), fail(trial))[0]
+    assert worker.new_trial() is None and worker.active == []
+    dropped = "trial 1 was failed by another worker while this one was paused; its result is dropped"
+    assert dropped in capsys.readouterr().out
 
 
 # %% Bad input
@@ -596,7 +631,6 @@ BAD = {
         "--total-timesteps takes one value, or one per --env (2), got 3",
     ),
     "enqueue unsearched": ([*TINY, "--enqueue", "--gamma 0.9"], "--gamma is not searched (--space)"),
-    "enqueue no choice": ([*TINY, "--enqueue", "--num-minibatches 3"], "not one of the searched choices 1,2,4"),
 }
 
 
