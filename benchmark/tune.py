@@ -984,20 +984,37 @@ class Worker:
         self.active: list[TrialRun] = []
         self.beats: dict[int, float] = {}  # trial number -> when this worker last recorded its heartbeat
         self.failures_in_row, self.next_check, self.waiting_said = 0, 0.0, False
+        self.stopping = False  # a Ctrl-C or SIGTERM came: stop at the next step
 
     def run(self) -> None:
+        signal.signal(signal.SIGINT, self.stop_soon)
+        signal.signal(signal.SIGTERM, self.stop_soon)
         try:
             remove_dead_run_dirs()
             reap_dead_workers(self.study, self.storage, self.me)
             while True:
+                self.check_stop()
                 self.beat()
                 self.poll_trials()
                 self.fill_slots()
                 if self.done():
                     return
                 time.sleep(POLL_S)
+                self.check_stop()
         finally:
             self.abandon(sys.exc_info()[1])
+
+    def stop_soon(self, signum, frame) -> None:
+        """Ctrl-C, SIGTERM: stop between two steps, not in the middle of starting a run (which would leave its
+        directory or its process unknown to the worker); a second one ends the worker at once."""
+        if self.stopping:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+        self.stopping = True
+
+    def check_stop(self) -> None:
+        if self.stopping:
+            raise KeyboardInterrupt
 
     def counts(self) -> tuple[int, int]:
         from optuna.trial import TrialState
@@ -1130,7 +1147,7 @@ class Worker:
 
     def abandon(self, error: BaseException | None) -> None:
         """The loop ended (Ctrl-C, SIGTERM, failures, any error): kill the runs, remove their directories, fail
-        the running trials and queue them again. A second Ctrl-C or SIGTERM now ends the worker at once."""
+        the running trials and queue them again. A Ctrl-C or SIGTERM now ends the worker at once."""
         import optuna
         from optuna.trial import TrialState
 
@@ -1228,7 +1245,9 @@ def importance_lines(study, complete: int) -> list[str]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "too few trials" and experimental warnings: the table says so itself
-            importances = optuna.importance.get_param_importances(study)
+            # PED-ANOVA by name: Optuna 4's default, fANOVA, needs scikit-learn
+            evaluator = optuna.importance.PedAnovaImportanceEvaluator()
+            importances = optuna.importance.get_param_importances(study, evaluator=evaluator)
     except (RuntimeError, ValueError) as e:
         return [f"Parameter importances could not be computed: {e}"]
     lines = ["How much each parameter decides whether a complete trial is among the best 10% "

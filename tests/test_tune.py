@@ -390,6 +390,33 @@ def test_error_mid_trial_leaves_nothing(tmp_path):
     assert not states["RUNNING"] and not states["COMPLETE"]
 
 
+# SIGTERM to the worker itself as it starts a run's process: after the run's directory exists, before its pid.
+SIGTERM_AT_START = """import os, signal, subprocess
+class Popen(subprocess.Popen):
+    def __init__(self, args, *more, **options):
+        if "--log-dir" in args and not getattr(Popen, "fired", False):
+            Popen.fired = True
+            os.kill(os.getpid(), signal.SIGTERM)
+        super().__init__(args, *more, **options)
+subprocess.Popen = Popen"""
+
+
+def test_signal_while_a_run_starts_leaves_nothing(tmp_path):
+    """SIGTERM (Ctrl-C alike) at the worst moment, as a run is being started: the worker stops at its next step,
+    not halfway, so the run is known, killed and its directory removed, and the trial queued again (exit 130)."""
+    journal = str(tmp_path / "s.journal")
+    w = Worker(tmp_path, "s", *TINY, "--seeds", "1", "--study", "s", "--storage", journal, "--trials", "1",
+               prelude=SIGTERM_AT_START)  # fmt: skip
+    assert w.proc.wait(60) == 130, w.text()
+    assert w.text().strip().splitlines()[-1] == "interrupted"
+    assert "trial 0: its worker was stopped; marked failed and queued to run again" in w.text()
+    (pid,) = w.run_pids()
+    wait_dead([pid], timeout=1)
+    assert not run_dirs(tmp_path)
+    states = by_state(journal_study(journal, "s"))
+    assert [t.number for t in states["FAIL"]] == [0] and states["WAITING"][0].user_attrs["retry_of"] == 0
+
+
 def test_hung_run_fails_its_trial(tmp_path):
     """A run that stops making progress (SIGSTOP from outside: alive, no output, no exit) is stopped at
     --run-timeout and fails its trial, with a line that says so; the worker goes on."""
