@@ -174,7 +174,7 @@ def missing(reason: str) -> None:
     developer's machine, but fail it in CI (CI=true), where .ci/run installs them all, so a green CI means it ran."""
     if IN_CI:
         pytest.fail(f"{reason} (CI=true: a test that needs it must run, not skip)", pytrace=False)
-    pytest.skip(reason)
+    pytest.skip(reason, allow_module_level=True)
 
 
 def require_module(name: str):

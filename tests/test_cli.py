@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT, SCRIPTS, run_script
+from conftest import ROOT, SCRIPTS, require_module, run_script
 
 FILES = {"discrete": "ppo_discrete.py", "continuous": "ppo_continuous.py"}
 # Several iterations in a few thousand steps: the continuous defaults take 2048 steps an iteration on 256x256 MLPs.
@@ -389,3 +389,16 @@ def test_readme_tutorial_map_points_at_the_definitions():
         titles = [line[5:].strip() for line in open(os.path.join(ROOT, path)) if line.startswith("# %% ")]
         expected = ["Args", "Envs", "Agent", "Rollout", "GAE", "Update", "Training loop"]
         assert titles[:-1] == expected and titles[-1].startswith("Plumbing"), titles
+
+
+@pytest.mark.parametrize("kind, env", [("discrete", "LunarLander-v3"), ("continuous", "LunarLanderContinuous-v3")])
+def test_box2d_extra_runs_lunarlander(kind, env, tmp_path):
+    """The `box2d` extra (in `dev` too) is what the LunarLander envs of the defaults suite need."""
+    require_module("Box2D")
+    out = run_script(FILES[kind], "--env", env, "--total-timesteps", "2048", "--log-dir", str(tmp_path),
+                     "--eval-episodes", "1", *SMALL[kind])  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "*"))
+    rows = read_episodes(run_dir)
+    assert rows and all(int(r["terminated"]) + int(r["truncated"]) == 1 for r in rows)
+    assert "eval: 1 episodes" in out.stdout

@@ -18,9 +18,9 @@ import time
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, missing, require_module
 
-optuna = pytest.importorskip("optuna")
+optuna = require_module("optuna")
 
 TUNE = os.path.join(ROOT, "benchmark", "tune.py")
 # 2 seeds x 2,048 CartPole steps a trial, a run in about 3 s (most of it importing torch)
@@ -228,10 +228,10 @@ def postgres():
     """A PostgreSQL server of our own: initdb into a temporary directory as an unprivileged user (`postgres` when
     the tests run as root), on 127.0.0.1 and a free port, a role with a password (scram-sha-256) and a database;
     stopped and removed at the end."""
-    psycopg = pytest.importorskip("psycopg")
+    psycopg = require_module("psycopg")
     bindir = pg_binaries()
     if bindir is None:
-        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl, postgres) not found; .ci/run installs them")
+        missing("PostgreSQL server binaries (initdb, pg_ctl, postgres) not found; .ci/run installs them")
     as_user = []
     if os.geteuid() == 0:
         import pwd
@@ -239,7 +239,7 @@ def postgres():
         try:
             user = pwd.getpwnam("postgres")
         except KeyError:
-            pytest.skip("running as root, and there is no `postgres` user to run the server as")
+            missing("running as root, and there is no `postgres` user to run the server as")
         as_user = ["runuser", "-u", "postgres", "--"]
     base = tempfile.mkdtemp(prefix="tune_pg_")  # not under pytest's tmp_path: that is private to root
     if as_user:
