@@ -200,7 +200,10 @@ def say(message: str) -> None:
 
 def run_env() -> dict[str, str]:
     """The environment of the scripts this worker starts: its own, without the database's URL and password."""
-    return {k: v for k, v in os.environ.items() if k not in STORAGE_VARS and not any(s in v for s in SECRETS)}
+    # A value is dropped if it is the password or a URL holding it; a substring test alone would drop PATH or HOME
+    # for a short password.
+    leaks = lambda v: any(v == s or ("://" in v and s in v) for s in SECRETS)  # noqa: E731
+    return {k: v for k, v in os.environ.items() if k not in STORAGE_VARS and not leaks(v)}
 
 
 # %% The search space
@@ -987,8 +990,7 @@ class Worker:
         self.stopping = False  # a Ctrl-C or SIGTERM came: stop at the next step
 
     def run(self) -> None:
-        signal.signal(signal.SIGINT, self.stop_soon)
-        signal.signal(signal.SIGTERM, self.stop_soon)
+        previous = {sig: signal.signal(sig, self.stop_soon) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             remove_dead_run_dirs()
             reap_dead_workers(self.study, self.storage, self.me)
@@ -1002,7 +1004,11 @@ class Worker:
                 time.sleep(POLL_S)
                 self.check_stop()
         finally:
-            self.abandon(sys.exc_info()[1])
+            try:
+                self.abandon(sys.exc_info()[1])
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
 
     def stop_soon(self, signum, frame) -> None:
         """Ctrl-C, SIGTERM: stop between two steps, not in the middle of starting a run (which would leave its
@@ -1023,9 +1029,16 @@ class Worker:
         return states.count(TrialState.COMPLETE) + states.count(TrialState.PRUNED), states.count(TrialState.RUNNING)
 
     def beat(self) -> None:
-        """Database: each running trial's heartbeat every --heartbeat seconds (what study.optimize's thread does)."""
-        for tr in self.active if self.database else []:
+        """Database: each running trial's heartbeat every --heartbeat seconds (what study.optimize's thread does).
+        A trial that is no longer running was failed by another worker while this one's beat had stopped: it is
+        dropped here, before its next run could start."""
+        from optuna.trial import TrialState
+
+        for tr in list(self.active) if self.database else []:
             if time.time() - self.beats[tr.trial.number] >= self.heartbeat:
+                if self.storage.get_trial(tr.trial._trial_id).state != TrialState.RUNNING:
+                    self.drop(tr)
+                    continue
                 self.storage.record_heartbeat(tr.trial._trial_id)
                 self.beats[tr.trial.number] = time.time()
 

@@ -155,6 +155,15 @@ def test_target_return_stops_at_the_episode_that_reached_it(mod, tmp_path, capsy
     assert summary.startswith("9 episodes, R3 4.33, 38 steps, ") and ", solved; logs in " in summary
 
 
+def test_target_return_is_reached_when_the_mean_equals_it(mod, tmp_path):
+    """R2 of Growing-v0 is exactly 4 at the 8th episode (env 1's fourth, 4 and 4), ending on env step 13 of
+    each env (episodes of 1 to 4 steps, each followed by a reset step): `>=`, not `>`, stops the run there."""
+    args = small_args(mod, env=env_for(mod, "Growing-v0", "GrowingCont-v0"), num_steps=8, vectorization="sync",
+                      total_timesteps=1600, target_return=4.0, target_window=2, log_dir=str(tmp_path))  # fmt: skip
+    result = mod.train(args)
+    assert result["solved"] and result["episodes"] == 8 and result["global_step"] == 26
+
+
 @pytest.mark.parametrize("kind", ["discrete", "continuous"])
 def test_eval_checkpoint_uses_the_saved_observation_statistics(kind, tmp_path):
     """--eval-checkpoint plays with the observation statistics in the checkpoint (the discrete script with

@@ -20,7 +20,17 @@ import pytest
 
 from conftest import ROOT, missing, require_module
 
-optuna = require_module("optuna")
+try:
+    import optuna
+except ImportError:  # failed per test below (in CI), not at collection, which would stop the whole session
+    optuna = None
+
+
+@pytest.fixture(autouse=True)
+def needs_optuna():
+    if optuna is None:
+        require_module("optuna")
+
 
 TUNE = os.path.join(ROOT, "benchmark", "tune.py")
 # 2 seeds x 2,048 CartPole steps a trial, a run in about 3 s (most of it importing torch)
@@ -305,7 +315,7 @@ def test_two_workers_share_postgresql(tmp_path, postgres):
 def test_killed_worker_postgresql(tmp_path, postgres):
     """SIGKILL a worker mid-trial: its heartbeat stops, the other worker fails the trial after the grace period
     (2 x --heartbeat 1 s) and runs it again."""
-    args = [*TINY, "--total-timesteps", "4096", "--study", "pgkill", "--trials", "2", "--heartbeat", "1"]
+    args = [*TINY, "--total-timesteps", "4096", "--study", "pgkill", "--trials", "2", "--heartbeat", "2"]
     env = {"TUNE_STORAGE": postgres["url"]}
     a = Worker(tmp_path, "a", *args, env=env)
     a.wait_for(r"seed 1 started \(pid \d+\)")
@@ -331,7 +341,7 @@ def test_paused_worker_postgresql(tmp_path, postgres):
     saying its heartbeat stopped, and queues it again; the paused worker, continued, drops that trial in one line,
     stops its runs and goes on with the study. Neither worker's runs get the database URL or password in their
     environment (one worker has them in TUNE_STORAGE, the other in PGPASSWORD)."""
-    args = [*TINY, "--total-timesteps", "4096", "--study", "pgpause", "--trials", "2", "--heartbeat", "1"]
+    args = [*TINY, "--total-timesteps", "4096", "--study", "pgpause", "--trials", "2", "--heartbeat", "2"]
     a = Worker(tmp_path, "a", *args, env={"TUNE_STORAGE": postgres["bare"], "PGPASSWORD": postgres["password"]})
     match = a.wait_for(r"trial (\d+): CartPole-v1 seed 1 started \(pid (\d+)\)")
     paused, envs = int(match.group(1)), [environ(int(match.group(2)))]  # a run lives 2 s or more: torch's import
@@ -340,7 +350,8 @@ def test_paused_worker_postgresql(tmp_path, postgres):
         b = Worker(tmp_path, "b", *args, env={"TUNE_STORAGE": postgres["url"]})
         b.wait_for(rf"trial {paused}: the heartbeat of its worker \S+:{a.proc.pid} stopped \(dead, paused, or cut off "
                    r"from the database\); marked failed and queued to run again")  # fmt: skip
-        envs.append(environ(int(b.wait_for(r"seed 1 started \(pid (\d+)\)").group(1))))
+        retry = b.wait_for(rf"trial (\d+) started \(retry of trial {paused}\)").group(1)
+        envs.append(environ(int(b.wait_for(rf"trial {retry}: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))))
     finally:
         a.proc.send_signal(signal.SIGCONT)
     out_a, out_b = a.finish(), b.finish()
@@ -449,7 +460,7 @@ def test_nan_objective_fails_and_counts(tmp_path):
     assert w.proc.wait(120) == 1, w.text()
     nan = "no episode ended in MountainCar-v0 seed 1: the objective is NaN"
     assert [n for n in range(3) if f"trial {n} failed: {nan}" in w.text()] == [0, 1, 2]
-    assert "meanwhile" not in w.text() and "Traceback" not in w.text()
+    assert "was failed by another worker" not in w.text() and "Traceback" not in w.text()
     last = w.text().strip().splitlines()[-1]
     assert last.startswith(f"tune.py: error: 3 trials in a row failed, the last with: {nan}"), last
     states = by_state(journal_study(journal, "n"))
