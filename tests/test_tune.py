@@ -357,6 +357,7 @@ def test_paused_worker_postgresql(tmp_path, postgres):
     out_a, out_b = a.finish(), b.finish()
     assert f"trial {paused} was failed by another worker while this one was paused; its result is dropped" in out_a
     assert "Traceback" not in out_a and "died" not in out_b
+    assert f"trial {paused}: CartPole-v1 seed 2 started" not in out_a  # dropped before its next run could start
     wait_dead(a.run_pids(), timeout=1)
     assert not run_dirs(tmp_path)
     study = optuna.load_study(study_name="pgpause", storage=postgres["url"])
