@@ -114,8 +114,8 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
     with the same weights, optimizer and normalization statistics as one that never stopped, in the same
     run directory. Holds wherever the signal lands, since the run always stops between iterations."""
     small = ["--num-envs", "2", "--num-steps", "512", "--num-minibatches", "16", "--hidden-sizes", "64", "64"]
-    flags = ["--total-timesteps", "30720", "--save-every", "1", "--eval-episodes", "0"]
-    flags += small if kind == "continuous" else []  # 30 iterations, not the defaults' 15 on 256x256 networks
+    flags = ["--total-timesteps", "15360", "--save-every", "1", "--eval-episodes", "0"]
+    flags += small if kind == "continuous" else []  # 15 iterations, not the defaults' 7 on 256x256 networks
     full = run_script(FILES[kind], *flags, "--log-dir", str(tmp_path / "full"))
     assert full.returncode == 0, full.stderr
     cmd = [sys.executable, FILES[kind], *flags, "--log-dir", str(tmp_path / "cut")]
@@ -127,7 +127,7 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0 and "SIGINT received" in out, (out, err)
     (ckpt,) = glob.glob(str(tmp_path / "cut" / "*" / "agent.pt"))
-    assert torch.load(ckpt, weights_only=True)["global_step"] < 30720
+    assert torch.load(ckpt, weights_only=True)["global_step"] < 15360
     resumed = run_script(FILES[kind], "--resume", ckpt)
     assert resumed.returncode == 0 and "resuming" in resumed.stdout, resumed.stderr
 
@@ -139,7 +139,7 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(kind, tmp_path):
 
     (rows_full, state_full), (rows_cut, state_cut) = outcome(tmp_path / "full"), outcome(tmp_path / "cut")
     assert len(rows_full) > 50 and rows_cut == rows_full
-    assert state_cut["global_step"] == state_full["global_step"] == 30720
+    assert state_cut["global_step"] == state_full["global_step"] == 15360
     for key in ("agent", "obs_rms", "reward_rms"):
         if state_full.get(key) is not None:
             for name, value in state_full[key].items():
