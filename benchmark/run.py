@@ -1,7 +1,9 @@
 """Run a named suite of experiments with the real scripts, then tabulate and plot the results.
 
 Usage:
-    python benchmark/run.py --suite defaults --workers 2     # our defaults: CartPole, Acrobot, Pendulum
+    python benchmark/run.py --suite defaults --workers 2     # our defaults: CartPole, Acrobot, LunarLander,
+                                                             #   Pendulum, LunarLanderContinuous
+    python benchmark/run.py --suite beyond --workers 1       # continuous defaults, new and old, on unnamed envs
     python benchmark/run.py --suite report --seeds 5         # the report's configurations on our flags
     python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, 1M steps (long)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
