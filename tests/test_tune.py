@@ -214,9 +214,10 @@ def test_pruned_trial_leaves_nothing(tmp_path):
         assert max(t.intermediate_values) == 12000  # checkpoint 3 of 10: the first after the 25% warmup
         runs = t.user_attrs["runs"]
         assert len(runs) == 3 and {r["ended"] for r in runs} == {"stopped"}
-        # Without the lockstep the first two would run to 40,000 before the third starts; a run overshoots a
-        # checkpoint by what it does between two polls, thousands of steps at these sizes.
-        assert all(12000 <= r["env_steps"] < 30000 for r in runs)
+        # Without the lockstep the first two would run to their 40,000 and end before the third starts; stopped,
+        # a run has overshot the checkpoint by what it did between two polls of a busy worker (18,000 steps and
+        # more seen in CI at these sizes: the bound only says it was stopped before its end).
+        assert all(12000 <= r["env_steps"] < 40000 for r in runs)
 
 
 # %% PostgreSQL
