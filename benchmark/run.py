@@ -43,6 +43,11 @@ class Experiment:
     target: float | None = None  # R20 that counts as solved (and stops the run when `stop_at_target`)
     stop_at_target: bool = False
     report: dict = field(default_factory=dict)  # the report's own row, where it has one
+    first_seed: int = 1  # seeds first_seed, first_seed + 1, ...: past the tuner's seeds where a study chose the flags
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.first_seed, self.first_seed + self.seeds))
 
 
 # The report's shared CartPole settings: one env, an update every 20 steps (the usual choice in the style
@@ -99,13 +104,28 @@ def report_suite(seeds: int) -> list[Experiment]:
     return exps
 
 
+# The discrete defaults came from a study on seeds 1 and 2 of these envs (issue 17): they are measured on others.
+DISCRETE_FIRST_SEED = 11
+
+
 def defaults_suite(seeds: int | None) -> list[Experiment]:
     """Default flags only, beside `--env` and the budget or stopping rule."""
+    first = {"first_seed": DISCRETE_FIRST_SEED}
     return [
-        Experiment("cartpole", "ppo_discrete.py", "CartPole-v1", ["--target-return", "500"], seeds or 10, 500.0, True),
-        Experiment("acrobot", "ppo_discrete.py", "Acrobot-v1", ["--total-timesteps", "500000"], seeds or 5, -80.0),
         Experiment(
-            "lunarlander", "ppo_discrete.py", "LunarLander-v3", ["--total-timesteps", "1000000"], seeds or 5, 200.0
+            "cartpole", "ppo_discrete.py", "CartPole-v1", ["--target-return", "500"], seeds or 10, 500.0, True, **first
+        ),  # fmt: skip
+        Experiment(
+            "acrobot", "ppo_discrete.py", "Acrobot-v1", ["--total-timesteps", "500000"], seeds or 5, -80.0, **first
+        ),  # fmt: skip
+        Experiment(
+            "lunarlander",
+            "ppo_discrete.py",
+            "LunarLander-v3",
+            ["--total-timesteps", "1000000"],
+            seeds or 5,
+            200.0,
+            **first,
         ),  # fmt: skip
         Experiment(
             "pendulum", "ppo_continuous.py", "Pendulum-v1", ["--target-return", "-200"], seeds or 10, -200.0, True
@@ -158,10 +178,10 @@ TINY = ["--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2", "--upd
 
 
 def tiny_suite(seeds: int | None) -> list[Experiment]:
-    """One short run per script (CartPole on two seeds, Pendulum on one), a few seconds each."""
+    """One short run per script (CartPole on seeds 1 and 2, Pendulum on seed 11), a few seconds each."""
     return [
         Experiment("cartpole", "ppo_discrete.py", "CartPole-v1", TINY, seeds or 2, 30.0),
-        Experiment("pendulum", "ppo_continuous.py", "Pendulum-v1", TINY, seeds or 1, -1000.0),
+        Experiment("pendulum", "ppo_continuous.py", "Pendulum-v1", TINY, seeds or 1, -1000.0, first_seed=11),
     ]
 
 
@@ -235,16 +255,17 @@ def run_metrics(ep: dict, wall_s: float, target: float | None) -> dict:
 def aggregate(exps: list[Experiment], out_dir: str) -> dict:
     summary = {}
     for exp in exps:
-        runs = []
-        for seed in range(1, exp.seeds + 1):
+        runs, seeds = [], []
+        for seed in exp.seed_list:
             stem = os.path.join(out_dir, "episodes", f"{exp.name}__{seed}")
             if os.path.exists(stem + ".json"):
                 with open(stem + ".json") as f:
                     wall = json.load(f)["wall_s"]
                 runs.append(run_metrics(load_episodes(stem + ".csv"), wall, exp.target))
+                seeds.append(seed)
         if runs:
             summary[exp.name] = {"env": exp.env, "target": exp.target, "flags": " ".join(exp.flags),
-                                 "runs": runs, "report": exp.report}  # fmt: skip
+                                 "runs": runs, "seeds": seeds, "report": exp.report}  # fmt: skip
     return summary
 
 
@@ -271,7 +292,11 @@ def markdown(summary: dict, suite_name: str, command: str) -> str:
         median = f"{np.median(solved):,.0f} (max {solved.max():,.0f})" if len(solved) == len(steps) else (
             f"{len(solved)}/{len(steps)} seeds reached it")  # fmt: skip
         target = "" if s["target"] is None else f" ({s['target']:g})"
-        lines.append(f"| {name} | {s['env']} | {len(runs)} | {col('episodes')} | {col('r20', '{:.2f}')} | "
+        first, last = s["seeds"][0], s["seeds"][-1]
+        seeds = (
+            str(len(runs)) if first == 1 else f"1 (seed {first})" if first == last else f"{len(runs)} ({first}-{last})"
+        )
+        lines.append(f"| {name} | {s['env']} | {seeds} | {col('episodes')} | {col('r20', '{:.2f}')} | "
                      f"{col('r_avg', '{:.2f}')} | {col('t_avg', '{:.2f}')} | {col('terminations')} | "
                      f"{col('truncations')} | {col('steps_to_target', '{:,.0f}')}{target} | {median} | "
                      f"{col('final_return_100', '{:.1f}')} | {col('wall_s')} | {col('sps', '{:,.0f}')} |")  # fmt: skip
@@ -284,10 +309,10 @@ def markdown(summary: dict, suite_name: str, command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def held_curves(name: str, runs: int, out_dir: str) -> list[tuple[np.ndarray, np.ndarray]]:
+def held_curves(name: str, seeds: list[int], out_dir: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """Each seed's (global_step, R20) per episode."""
     curves = []
-    for seed in range(1, runs + 1):
+    for seed in seeds:
         ep = load_episodes(os.path.join(out_dir, "episodes", f"{name}__{seed}.csv"))
         curves.append((ep["global_step"], rolling_mean(ep["return"], 20)))
     return curves
@@ -303,7 +328,7 @@ def mean_band(curves: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]
 def plot_env(ax_ep, ax_steps, summary: dict, names: list[str], out_dir: str) -> None:
     """R20 against episodes and against env steps, a line per experiment, a band of +- one std over seeds."""
     for name in names:
-        curves = held_curves(name, len(summary[name]["runs"]), out_dir)
+        curves = held_curves(name, summary[name]["seeds"], out_dir)
         n = max(len(r) for _, r in curves)
         m, sd = mean_band([r for _, r in curves], n)
         (line,) = ax_ep.plot(np.arange(1, n + 1), m, label=name, lw=1.2)
@@ -346,10 +371,10 @@ def plot_solve_grid(summary: dict, names: list[str], out_dir: str, env: str, sui
     ax.set_ylabel(f"episodes to R20 {summary[names[0]]['target']:g}")
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7)
-    n = max(len(r) for name in names for _, r in held_curves(name, len(summary[name]["runs"]), out_dir))
+    n = max(len(r) for name in names for _, r in held_curves(name, summary[name]["seeds"], out_dir))
     for i, name in enumerate(names):
         sub = fig.add_subplot(grid[1 + i // cols, i % cols])
-        curves = [r for _, r in held_curves(name, len(summary[name]["runs"]), out_dir)]
+        curves = [r for _, r in held_curves(name, summary[name]["seeds"], out_dir)]
         for r in curves:
             sub.plot(np.arange(1, len(r) + 1), r, color="0.6", lw=0.6)
         m, _ = mean_band(curves, n)
@@ -403,7 +428,7 @@ def main() -> None:
     out_dir = os.path.join(opts.results, opts.suite)
     os.makedirs(os.path.join(out_dir, "episodes"), exist_ok=True)
     # Seed by seed across experiments, so a suite stopped early has the first seeds of every experiment.
-    jobs = [(e, s) for s in range(1, max(e.seeds for e in exps) + 1) for e in exps if s <= e.seeds]
+    jobs = [(e, e.first_seed + i) for i in range(max(e.seeds for e in exps)) for e in exps if i < e.seeds]
     todo = [(e, s) for e, s in jobs if not os.path.exists(os.path.join(out_dir, "episodes", f"{e.name}__{s}.json"))]
     if not opts.aggregate_only and todo:
         print(f"{len(jobs)} runs in suite {opts.suite!r}, {len(jobs) - len(todo)} already done, {len(todo)} to run")

@@ -33,10 +33,11 @@ the complete ones there: its processes are killed and their directories removed.
 A worker that dies mid-trial: with a database, Optuna's heartbeat marks its trial failed after twice
 --heartbeat seconds and the trial is queued to run again; with a journal file (one machine, no heartbeat),
 every trial records its worker's host and pid, and a worker that finds a running trial of this host whose
-worker process is gone fails it and queues it again. Either way a trial is retried once. A worker that was
-only paused past the heartbeat (a suspended laptop, a database outage) drops that trial when it goes on. A
-worker that stops (Ctrl-C, SIGTERM, an error) kills its runs, removes their directories and queues its
-trials again; a run past --run-timeout is taken as hung and fails its trial.
+worker process is gone fails it and queues it again. Either way a trial is retried once (a deliberate stop
+uses up no retry). A worker that was only paused past the heartbeat (a suspended laptop, a database outage)
+drops that trial when it goes on; Ctrl-Z pauses its runs with it. A worker that stops (Ctrl-C, SIGTERM, an
+error) kills its runs, removes their directories and queues its trials again; a run past --run-timeout is
+taken as hung and fails its trial.
 """
 
 import argparse
@@ -72,6 +73,7 @@ CHECKPOINTS = 10  # intermediate values at 10%, 20%, ..., 90% of the budget
 TARGET_WINDOW = 20  # the scripts' --target-window default: R20, as in the report
 FINAL_EPISODES = 100  # without --target: the mean of the last 100 training episodes
 POLL_S = 0.25  # how often runs are read: a run passes a checkpoint by at most this before it can be paused
+ORIGINS = (("rerun_of", "rerun"), ("retry_of", "retry"))  # a queued trial's user attribute: which trial it runs again
 TMP_PREFIX = "ppo_tune_"  # run directories are <tmp>/ppo_tune_<worker pid>_*: a dead worker's can be found
 # Flags tune.py sets itself on every run; --space and --fixed may not name them.
 OWN_FLAGS = {"env", "seed", "total-timesteps", "eval-episodes", "log-dir", "target-return"}
@@ -508,17 +510,24 @@ def storage_label(spec: str) -> str:
     return make_url(spec).render_as_string(hide_password=True)
 
 
-def retry(study, trial, why: str = "") -> None:
-    """Queue again, once, a failed trial whose worker died (found by the journal's dead-pid check) or was
-    stopped."""
+def retry(study, trial, why: str = "", counts: bool = True) -> None:
+    """Queue again a failed trial whose worker died (found by the journal's dead-pid check or the heartbeat) or
+    stopped: once, as a trial that kills its worker must not kill every worker in turn. A deliberate stop (Ctrl-C,
+    SIGTERM: `counts=False`) is not the trial's doing and uses up no retry: the rerun records `rerun_of`."""
     worker = trial.user_attrs.get("worker", {})
     why = why or f"its worker {worker.get('host', '?')}:{worker.get('pid', '?')} died"
-    if "retry_of" in trial.user_attrs:
+    if counts and "retry_of" in trial.user_attrs:
         say(f"trial {trial.number} (a retry of trial {trial.user_attrs['retry_of']}): {why}; marked failed, not "
             "retried again")  # fmt: skip
         return
-    study.enqueue_trial(trial.params, user_attrs={"retry_of": trial.number})
+    kept = {k: trial.user_attrs[k] for k in ("retry_of",) if k in trial.user_attrs}  # a retry stays a retry
+    study.enqueue_trial(trial.params, user_attrs={**kept, "retry_of" if counts else "rerun_of": trial.number})
     say(f"trial {trial.number}: {why}; marked failed and queued to run again")
+
+
+def dropped(number: int) -> str:
+    return (f"trial {number} was failed by another worker while this one's heartbeat had stopped (paused, stalled or "
+            "cut off from the database); its result is dropped")  # fmt: skip
 
 
 def heartbeat_stopped(study, trial) -> None:
@@ -690,8 +699,13 @@ class Run:
         self.log_dir = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}_")
         self.output = open(os.path.join(self.log_dir, "output.txt"), "w")
         argv = [sys.executable, os.path.join(ROOT, command[1]), *command[2:], "--log-dir", self.log_dir]
-        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.output, stderr=subprocess.STDOUT, env=run_env(),
-                                     start_new_session=True, preexec_fn=die_with_parent(os.getpid()))  # fmt: skip
+        try:
+            self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.output, stderr=subprocess.STDOUT, env=run_env(),
+                                         start_new_session=True, preexec_fn=die_with_parent(os.getpid()))  # fmt: skip
+        except BaseException:  # no process (too many open files, a missing interpreter): no directory either
+            self.output.close()
+            shutil.rmtree(self.log_dir, ignore_errors=True)
+            raise
         self.steps: list[int] = []  # global step at the end of each episode
         self.returns: list[float] = []
         self.solved_at: int | None = None  # first step at which the last TARGET_WINDOW returns reach the target
@@ -988,9 +1002,11 @@ class Worker:
         self.beats: dict[int, float] = {}  # trial number -> when this worker last recorded its heartbeat
         self.failures_in_row, self.next_check, self.waiting_said = 0, 0.0, False
         self.stopping = False  # a Ctrl-C or SIGTERM came: stop at the next step
+        self.suspending = False  # a Ctrl-Z came: pause the runs and stop at the next step
 
     def run(self) -> None:
         previous = {sig: signal.signal(sig, self.stop_soon) for sig in (signal.SIGINT, signal.SIGTERM)}
+        previous[signal.SIGTSTP] = signal.signal(signal.SIGTSTP, self.suspend_soon)
         try:
             remove_dead_run_dirs()
             reap_dead_workers(self.study, self.storage, self.me)
@@ -1018,9 +1034,28 @@ class Worker:
             os.kill(os.getpid(), signum)
         self.stopping = True
 
+    def suspend_soon(self, signum, frame) -> None:
+        self.suspending = True
+
     def check_stop(self) -> None:
         if self.stopping:
             raise KeyboardInterrupt
+        if self.suspending:
+            self.suspend()
+
+    def suspend(self) -> None:
+        """Ctrl-Z: the runs have their own sessions (so that a Ctrl-C reaches only the worker), out of the terminal's
+        reach: pause them, stop, and on `fg` (SIGCONT) continue them. Paused, they do not count towards
+        --run-timeout; with a database, a stop past twice the heartbeat loses the trials (dropped on `fg`)."""
+        self.suspending = False
+        runs = [r for tr in self.active for r in tr.runs if r.returncode is None and not r.paused]
+        for run in runs:
+            run.pause()
+        say(f"suspended with its {len(runs)} running runs; `fg` (or SIGCONT) continues")
+        os.kill(os.getpid(), signal.SIGSTOP)  # not SIGTSTP again: that one is dropped in an orphaned process group
+        for run in runs:
+            run.resume()
+        say("continued")
 
     def counts(self) -> tuple[int, int]:
         from optuna.trial import TrialState
@@ -1088,16 +1123,16 @@ class Worker:
         try:
             tr = TrialRun(trial, self.setup, self.me, self.run_timeout)
         except optuna.exceptions.UpdateFinishedTrialError:  # paused between ask() and its first attribute
-            say(f"trial {trial.number} was failed by another worker while this one was paused; its result is dropped")
+            say(dropped(trial.number))
             return None
         except BaseException:
             with contextlib.suppress(Exception):  # its flags could not be made: failed, not worth a retry
                 self.study.tell(trial, state=TrialState.FAIL)
             raise
         self.active.append(tr)
-        retried = trial.user_attrs.get("retry_of")
-        say(f"trial {trial.number} started{f' (retry of trial {retried})' if retried is not None else ''}: "
-            f"{shlex.join(tr.flags) or '(defaults)'}")  # fmt: skip
+        attrs = trial.user_attrs
+        origin = next((f" ({word} of trial {attrs[key]})" for key, word in ORIGINS if key in attrs), "")
+        say(f"trial {trial.number} started{origin}: {shlex.join(tr.flags) or '(defaults)'}")
         return tr
 
     def finish(self, tr: TrialRun, outcome: str) -> None:
@@ -1144,7 +1179,7 @@ class Worker:
         if tr in self.active:
             self.active.remove(tr)
         tr.close(kill=True)
-        say(f"trial {tr.trial.number} was failed by another worker while this one was paused; its result is dropped")
+        say(dropped(tr.trial.number))
 
     def done(self) -> bool:
         if self.active:
@@ -1176,7 +1211,7 @@ class Worker:
             try:
                 self.study.tell(tr.trial, state=TrialState.FAIL)
                 frozen = next(t for t in self.study.get_trials(deepcopy=False) if t.number == tr.trial.number)
-                retry(self.study, frozen, why)
+                retry(self.study, frozen, why, counts=not isinstance(error, KeyboardInterrupt))
             except (ValueError, optuna.exceptions.UpdateFinishedTrialError):
                 pass  # already failed by another worker, which queued it again
             except Exception as e:  # the storage itself may be what failed
@@ -1232,7 +1267,7 @@ def write_report(study, setup: Setup, label: str, out_dir: str) -> str:
         if t.state == TrialState.PRUNED and t.intermediate_values:
             step = max(t.intermediate_values)
             value = f"({t.intermediate_values[step]:.4g} at {step:,})"
-        note = f" (retry of {t.user_attrs['retry_of']})" if "retry_of" in t.user_attrs else ""
+        note = next((f" ({word} of {t.user_attrs[key]})" for key, word in ORIGINS if key in t.user_attrs), "")
         lines.append(f"| {t.number}{note} | {t.state.name.lower()} | {value} | {t.user_attrs.get('env_steps', 0):,} | "
                      f"`{t.user_attrs.get('flags', '') or '(defaults)'}` |")  # fmt: skip
     lines += ["", "## Parameter importances", "", *importance_lines(study, len(complete))]

@@ -75,7 +75,7 @@ def table_rows(path) -> dict[str, list[str]]:
 
 
 def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
-    """benchmark/run.py as documented, on its tiny suite (CartPole on 2 seeds, Pendulum on 1), into --results: first
+    """benchmark/run.py as documented, on its tiny suite (CartPole on seeds 1-2, Pendulum on 11), into --results: first
     `--only cartpole` (only its runs happen), then the whole suite (the finished runs are skipped, not redone), then
     `--aggregate-only` (nothing runs). The table's numbers are those of the runs' own CSVs (episodes, R20, R_avg,
     T_avg, terminations, truncations, as mean ± std over seeds), and each CSV agrees with the summary line its
@@ -90,7 +90,7 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
     assert list(table_rows(suite / "results.md")) == ["cartpole"]
     done = {name: (suite / "episodes" / name).read_bytes() for name in os.listdir(suite / "episodes")}
     out = bench()
-    assert "3 runs in suite 'tiny', 2 already done, 1 to run" in out.stdout and "pendulum seed 1:" in out.stdout
+    assert "3 runs in suite 'tiny', 2 already done, 1 to run" in out.stdout and "pendulum seed 11:" in out.stdout
     assert all((suite / "episodes" / name).read_bytes() == data for name, data in done.items())
     out = bench("--aggregate-only")
     assert "runs in suite" not in out.stdout
@@ -98,9 +98,9 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
     assert list(rows) == ["cartpole", "pendulum"]
     assert (suite / "CartPole-v1.png").stat().st_size > 0 and (suite / "Pendulum-v1.png").stat().st_size > 0
     summary = json.loads((suite / "results.json").read_text())
-    for name, seeds in (("cartpole", 2), ("pendulum", 1)):
+    for name, seeds, shown in (("cartpole", [1, 2], "2"), ("pendulum", [11], "1 (seed 11)")):
         per_seed = []
-        for seed in range(1, seeds + 1):
+        for i, seed in enumerate(seeds):
             with open(suite / "episodes" / f"{name}__{seed}.csv") as f:
                 csv_rows = list(csv.DictReader(f))
             returns = np.array([float(r["return"]) for r in csv_rows])
@@ -110,12 +110,12 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
                              len(returns) - terminated])  # fmt: skip
             line = json.loads((suite / "episodes" / f"{name}__{seed}.json").read_text())["summary"]
             assert line.startswith(f"{len(returns)} episodes, R20 {returns[-20:].mean():.2f}, 2,048 steps"), line
-            assert summary[name]["runs"][seed - 1]["episodes"] == len(returns)
+            assert summary[name]["runs"][i]["episodes"] == len(returns)
         values = np.array(per_seed, dtype=float)
         formats = ["{:.1f}", "{:.2f}", "{:.2f}", "{:.2f}", "{:.1f}", "{:.1f}"]
         stats = zip(formats, values.mean(0), values.std(0), strict=True)
         expected = [f"{fmt.format(m)} ± {fmt.format(s)}" for fmt, m, s in stats]
-        assert rows[name][2] == str(seeds) and rows[name][3:9] == expected, (rows[name], expected)
+        assert rows[name][2] == shown and rows[name][3:9] == expected, (rows[name], expected)
     assert sorted(os.listdir(os.path.join(ROOT, "benchmark", "results"))) == repo_results
 
 

@@ -39,6 +39,10 @@ TINY = ["--script", "ppo_discrete.py", "--env", "CartPole-v1", "--total-timestep
         "--fixed", "--num-envs 2 --num-steps 64 --update-epochs 2"]  # fmt: skip
 
 
+DROPPED = ("trial {} was failed by another worker while this one's heartbeat had stopped (paused, stalled or cut off "
+           "from the database); its result is dropped")  # fmt: skip
+
+
 class Worker:
     """One `tune.py` process, its stdout and stderr in a file that the test reads while it runs."""
 
@@ -338,15 +342,16 @@ def environ(pid: int) -> str:
 
 
 def test_paused_worker_postgresql(tmp_path, postgres):
-    """SIGSTOP a worker mid-trial for longer than 2 x --heartbeat while another one runs: the other fails its trial,
-    saying its heartbeat stopped, and queues it again; the paused worker, continued, drops that trial in one line,
-    stops its runs and goes on with the study. Neither worker's runs get the database URL or password in their
-    environment (one worker has them in TUNE_STORAGE, the other in PGPASSWORD)."""
+    """SIGSTOP a worker and its run mid-trial for longer than 2 x --heartbeat while another one runs: the other fails
+    its trial, saying its heartbeat stopped, and queues it again; the paused worker, continued, drops that trial in
+    one line, having killed its run, and goes on with the study. Neither worker's runs get the database URL or
+    password in their environment (one worker has them in TUNE_STORAGE, the other in PGPASSWORD)."""
     args = [*TINY, "--total-timesteps", "4096", "--study", "pgpause", "--trials", "2", "--heartbeat", "2"]
     a = Worker(tmp_path, "a", *args, env={"TUNE_STORAGE": postgres["bare"], "PGPASSWORD": postgres["password"]})
     match = a.wait_for(r"trial (\d+): CartPole-v1 seed 1 started \(pid (\d+)\)")
     paused, envs = int(match.group(1)), [environ(int(match.group(2)))]  # a run lives 2 s or more: torch's import
     a.proc.send_signal(signal.SIGSTOP)
+    os.kill(int(match.group(2)), signal.SIGSTOP)  # its run too, as on a suspended laptop: it is alive when dropped
     try:
         b = Worker(tmp_path, "b", *args, env={"TUNE_STORAGE": postgres["url"]})
         b.wait_for(rf"trial {paused}: the heartbeat of its worker \S+:{a.proc.pid} stopped \(dead, paused, or cut off "
@@ -354,9 +359,10 @@ def test_paused_worker_postgresql(tmp_path, postgres):
         retry = b.wait_for(rf"trial (\d+) started \(retry of trial {paused}\)").group(1)
         envs.append(environ(int(b.wait_for(rf"trial {retry}: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))))
     finally:
-        a.proc.send_signal(signal.SIGCONT)
+        a.proc.send_signal(signal.SIGCONT)  # not its run: only a kill ends that one, and the drop must kill it
+    a.wait_for(re.escape(DROPPED.format(paused)))
+    assert not alive(int(match.group(2)))  # killed as it was dropped, not only once the worker ends
     out_a, out_b = a.finish(), b.finish()
-    assert f"trial {paused} was failed by another worker while this one was paused; its result is dropped" in out_a
     assert "Traceback" not in out_a and "died" not in out_b
     assert f"trial {paused}: CartPole-v1 seed 2 started" not in out_a  # dropped before its next run could start
     wait_dead(a.run_pids(), timeout=1)
@@ -427,7 +433,74 @@ def test_signal_while_a_run_starts_leaves_nothing(tmp_path):
     wait_dead([pid], timeout=1)
     assert not run_dirs(tmp_path)
     states = by_state(journal_study(journal, "s"))
-    assert [t.number for t in states["FAIL"]] == [0] and states["WAITING"][0].user_attrs["retry_of"] == 0
+    assert [t.number for t in states["FAIL"]] == [0] and states["WAITING"][0].user_attrs == {"rerun_of": 0}
+    # A deliberate stop uses up no retry: stopped again, the rerun is queued again, not "not retried again".
+    args = [*TINY, "--seeds", "1", "--study", "s", "--storage", journal, "--trials", "1"]
+    again = Worker(tmp_path, "again", *args)
+    again.wait_for(r"trial 1 started \(rerun of trial 0\)")
+    again.wait_for(r"trial 1: CartPole-v1 seed 1 started")
+    again.proc.send_signal(signal.SIGTERM)
+    assert again.proc.wait(60) == 130, again.text()
+    assert "trial 1: its worker was stopped; marked failed and queued to run again" in again.text()
+    last = Worker(tmp_path, "last", *args)
+    assert "trial 2 started (rerun of trial 1)" in last.finish()
+    states = by_state(journal_study(journal, "s"))
+    assert [t.number for t in states["FAIL"]] == [0, 1] and [t.number for t in states["COMPLETE"]] == [2]
+    assert "retry_of" not in states["COMPLETE"][0].user_attrs  # its retry, should its worker die, is still there
+    assert not run_dirs(tmp_path)
+
+
+def state(pid: int) -> str:
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()[0]
+
+
+def test_ctrl_z_pauses_the_runs_too(tmp_path):
+    """Ctrl-Z (SIGTSTP) stops the worker and its runs, which have sessions of their own; `fg` (SIGCONT) continues
+    both, and the time stopped does not count towards --run-timeout: stopped for longer, the trial completes."""
+    journal = str(tmp_path / "z.journal")
+    w = Worker(tmp_path, "z", *TINY, "--seeds", "1", "--study", "z", "--storage", journal, "--trials", "1",
+               "--run-timeout", "6")  # fmt: skip
+    run = int(w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))
+    time.sleep(0.5)
+    w.proc.send_signal(signal.SIGTSTP)
+    w.wait_for(r"suspended with its 1 running runs; `fg` \(or SIGCONT\) continues")
+    deadline = time.time() + 5
+    while state(w.proc.pid) != "T" and time.time() < deadline:
+        time.sleep(0.05)
+    assert state(w.proc.pid) == "T" and state(run) == "T"
+    time.sleep(7)  # past --run-timeout
+    assert state(w.proc.pid) == "T" and state(run) == "T"
+    w.proc.send_signal(signal.SIGCONT)
+    out = w.finish()
+    assert "continued" in out.splitlines() and "hung" not in out, out
+    assert [t.state.name for t in journal_study(journal, "z").get_trials()] == ["COMPLETE"]
+    assert not run_dirs(tmp_path)
+
+
+# subprocess.Popen fails for the first run, as it would with too many open files.
+POPEN_FAILS = """import errno, os, subprocess
+class Popen(subprocess.Popen):
+    def __init__(self, args, *more, **options):
+        if "--log-dir" in args:
+            raise OSError(errno.EMFILE, os.strerror(errno.EMFILE))
+        super().__init__(args, *more, **options)
+subprocess.Popen = Popen"""
+
+
+def test_run_that_cannot_start_leaves_nothing(tmp_path):
+    """A run whose process cannot be started: the worker stops with the error in one line (exit 1), its trial
+    failed and queued again, and the directory made for the run removed."""
+    journal = str(tmp_path / "o.journal")
+    w = Worker(tmp_path, "o", *TINY, "--seeds", "1", "--study", "o", "--storage", journal, "--trials", "1",
+               prelude=POPEN_FAILS)  # fmt: skip
+    assert w.proc.wait(60) == 1, w.text()
+    last = w.text().strip().splitlines()[-1]
+    assert last.startswith("tune.py: error: OSError: [Errno 24] Too many open files"), last
+    assert "Traceback" not in w.text()
+    assert not run_dirs(tmp_path)
+    states = by_state(journal_study(journal, "o"))
+    assert [t.number for t in states["FAIL"]] == [0] and states["WAITING"][0].user_attrs == {"retry_of": 0}
 
 
 def test_hung_run_fails_its_trial(tmp_path):
@@ -628,8 +701,7 @@ def test_worker_steps_when_another_worker_failed_the_trial(tmp_path, capsys):
     ask = study.ask
     study.ask = lambda: (trial := ask(), fail(trial))[0]
     assert worker.new_trial() is None and worker.active == []
-    dropped = "trial 1 was failed by another worker while this one was paused; its result is dropped"
-    assert dropped in capsys.readouterr().out
+    assert DROPPED.format(1) in capsys.readouterr().out
 
 
 # %% Bad input
