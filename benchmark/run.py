@@ -156,15 +156,26 @@ def mujoco_suite(seeds: int | None) -> list[Experiment]:
 OLD_CONTINUOUS = ["--num-envs", "8", "--num-steps", "128", "--num-minibatches", "16", "--update-epochs", "10",
                   "--learning-rate", "1e-3", "--gamma", "0.95", "--hidden-sizes", "64", "64", "--activation", "tanh",
                   "--init-log-std", "0"]  # fmt: skip
-# Gymnasium envs that no default was tuned on, with their reward_threshold where they have one.
+# ppo_discrete.py's defaults until the study of issue 17 replaced them, every flag that study searched.
+OLD_DISCRETE = ["--num-envs", "8", "--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "10",
+                "--learning-rate", "2.5e-3", "--anneal-lr", "--gamma", "0.99", "--gae-lambda", "0.95",
+                "--ent-coef", "0", "--clip-coef", "0.2", "--hidden-sizes", "64", "64"]  # fmt: skip
+# Gymnasium envs that no default was tuned on, with their reward_threshold where they have one. The discrete
+# script takes only flat Box observations: of Gymnasium's own envs that leaves MountainCar-v0 (and CartPole-v0,
+# CartPole-v1 cut at 200 steps). MountainCar gets 1M steps: the old defaults needed most of them.
+BEYOND_DISCRETE = (("MountainCar-v0", -110.0, 1_000_000), ("CartPole-v0", 195.0, 300_000))
 BEYOND_CONTINUOUS = (("MountainCarContinuous-v0", 90.0), ("BipedalWalker-v3", 300.0),
                      ("InvertedPendulum-v5", 950.0), ("InvertedDoublePendulum-v5", 9100.0), ("Reacher-v5", -3.75),
                      ("Swimmer-v5", 360.0))  # fmt: skip
 
 
 def beyond_suite(seeds: int | None) -> list[Experiment]:
-    """Today's defaults beside the previous ones on envs beyond the named ones, 300k steps each."""
+    """Today's defaults beside the previous ones on envs beyond the named ones (continuous: 300k steps each)."""
     exps = []
+    for env, target, steps in BEYOND_DISCRETE:
+        name, budget = env.split("-")[0].lower(), ["--total-timesteps", str(steps)]
+        exps.append(Experiment(f"{name}_defaults", "ppo_discrete.py", env, budget, seeds or 2, target))
+        exps.append(Experiment(f"{name}_old", "ppo_discrete.py", env, [*budget, *OLD_DISCRETE], seeds or 2, target))
     for env, target in BEYOND_CONTINUOUS:
         name, budget = env.split("-")[0].lower(), ["--total-timesteps", "300000"]
         exps.append(Experiment(f"{name}_defaults", "ppo_continuous.py", env, budget, seeds or 2, target))
