@@ -138,19 +138,19 @@ def floors(mod, args, repeats: int) -> dict:
 def run_training(script: str, env: str, flags: list[str], total: int) -> dict:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    log_dir = tempfile.mkdtemp(prefix="ppo_tp_")
-    cmd = [sys.executable, script, "--env", env, "--total-timesteps", str(total), "--eval-episodes", "0",
-           "--log-dir", log_dir, *flags]  # fmt: skip
-    start = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - start
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
-    (run_dir,) = [os.path.join(log_dir, d) for d in os.listdir(log_dir)]
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
+    with tempfile.TemporaryDirectory(prefix="ppo_tp_") as log_dir:
+        cmd = [sys.executable, script, "--env", env, "--total-timesteps", str(total), "--eval-episodes", "0",
+               "--log-dir", log_dir, *flags]  # fmt: skip
+        start = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
+        (run_dir,) = [os.path.join(log_dir, d) for d in os.listdir(log_dir)]
+        acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+        acc.Reload()
     sps_events = acc.Scalars("charts/SPS")
     burn = len(sps_events) // 5
     first, last = sps_events[burn], sps_events[-1]
@@ -167,12 +167,12 @@ def run_training(script: str, env: str, flags: list[str], total: int) -> dict:
 def time_to_solve(script: str, env: str, target: float, seeds: int) -> dict:
     walls, solved = [], 0
     for seed in range(1, seeds + 1):
-        log_dir = tempfile.mkdtemp(prefix="ppo_tts_")
-        cmd = [sys.executable, script, "--env", env, "--seed", str(seed), "--target-return", str(target),
-               "--eval-episodes", "0", "--log-dir", log_dir]  # fmt: skip
-        start = time.perf_counter()
-        out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-        walls.append(time.perf_counter() - start)
+        with tempfile.TemporaryDirectory(prefix="ppo_tts_") as log_dir:
+            cmd = [sys.executable, script, "--env", env, "--seed", str(seed), "--target-return", str(target),
+                   "--eval-episodes", "0", "--log-dir", log_dir]  # fmt: skip
+            start = time.perf_counter()
+            out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+            walls.append(time.perf_counter() - start)
         solved += ", solved;" in out.stdout
     return {"time_to_solve_s": statistics.median(walls), "time_to_solve_runs": walls, "solved": f"{solved}/{seeds}"}
 

@@ -117,6 +117,7 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
         expected = [f"{fmt.format(m)} ± {fmt.format(s)}" for fmt, m, s in stats]
         assert rows[name][2] == shown and rows[name][3:9] == expected, (rows[name], expected)
     assert sorted(os.listdir(os.path.join(ROOT, "benchmark", "results"))) == repo_results
+    assert not [d for d in os.listdir(tmp_path) if d.startswith("ppo_")]  # no run's temporary directory left
 
 
 def test_throughput_py_end_to_end_on_the_tiny_preset(tmp_path):
@@ -134,3 +135,4 @@ def test_throughput_py_end_to_end_on_the_tiny_preset(tmp_path):
     assert result["training_sps"] > 0 and 0 < result["rollout_fraction"] < 1 and result["peak_rss_mb"] > 50
     for row in ("env floor", "rollout floor", "update floor", "training, after burn-in", "peak resident memory"):
         assert row in out.stdout, row
+    assert not [d for d in os.listdir(tmp_path) if d.startswith("ppo_")]  # the runs' temporary directories are gone
