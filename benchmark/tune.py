@@ -73,7 +73,7 @@ CHECKPOINTS = 10  # intermediate values at 10%, 20%, ..., 90% of the budget
 TARGET_WINDOW = 20  # the scripts' --target-window default: R20, as in the report
 FINAL_EPISODES = 100  # without --target: the mean of the last 100 training episodes
 POLL_S = 0.25  # how often runs are read: a run passes a checkpoint by at most this before it can be paused
-ORIGINS = (("rerun_of", "rerun"), ("retry_of", "retry"))  # a queued trial's user attribute: which trial it runs again
+MAX_RERUNS = 3  # deliberate stops a trial may have before a stop uses up its retry
 TMP_PREFIX = "ppo_tune_"  # run directories are <tmp>/ppo_tune_<worker pid>_*: a dead worker's can be found
 # Flags tune.py sets itself on every run; --space and --fixed may not name them.
 OWN_FLAGS = {"env", "seed", "total-timesteps", "eval-episodes", "log-dir", "target-return"}
@@ -513,16 +513,26 @@ def storage_label(spec: str) -> str:
 def retry(study, trial, why: str = "", counts: bool = True) -> None:
     """Queue again a failed trial whose worker died (found by the journal's dead-pid check or the heartbeat) or
     stopped: once, as a trial that kills its worker must not kill every worker in turn. A deliberate stop (Ctrl-C,
-    SIGTERM: `counts=False`) is not the trial's doing and uses up no retry: the rerun records `rerun_of`."""
-    worker = trial.user_attrs.get("worker", {})
+    SIGTERM: `counts=False`) is not the trial's doing and uses up no retry: the rerun records `rerun_of`; after
+    MAX_RERUNS of them (SIGTERM may also be a scheduler's eviction, again and again) a stop counts too."""
+    worker, attrs = trial.user_attrs.get("worker", {}), trial.user_attrs
     why = why or f"its worker {worker.get('host', '?')}:{worker.get('pid', '?')} died"
-    if counts and "retry_of" in trial.user_attrs:
-        say(f"trial {trial.number} (a retry of trial {trial.user_attrs['retry_of']}): {why}; marked failed, not "
-            "retried again")  # fmt: skip
+    counts = counts or attrs.get("reruns", 0) >= MAX_RERUNS
+    if counts and "retry_of" in attrs:
+        say(f"trial {trial.number} (a retry of trial {attrs['retry_of']}): {why}; marked failed, not retried again")
         return
-    kept = {k: trial.user_attrs[k] for k in ("retry_of",) if k in trial.user_attrs}  # a retry stays a retry
-    study.enqueue_trial(trial.params, user_attrs={**kept, "retry_of" if counts else "rerun_of": trial.number})
+    kept = {k: attrs[k] for k in ("retry_of", "reruns") if k in attrs}  # a retry stays a retry
+    more = {"retry_of": trial.number} if counts else {"rerun_of": trial.number, "reruns": attrs.get("reruns", 0) + 1}
+    study.enqueue_trial(trial.params, user_attrs={**kept, **more})
     say(f"trial {trial.number}: {why}; marked failed and queued to run again")
+
+
+def origin(attrs: dict) -> str:
+    """Which trials a queued one runs again, for its start line and the report."""
+    found = [
+        f"{word} of trial {attrs[key]}" for key, word in (("rerun_of", "rerun"), ("retry_of", "retry")) if key in attrs
+    ]
+    return f" ({', '.join(found)})" if found else ""
 
 
 def dropped(number: int) -> str:
@@ -697,13 +707,15 @@ class Run:
     def __init__(self, command: list[str], label: str, budget: int, target: float | None, limit_s: float):
         self.command, self.label, self.budget, self.target, self.limit_s = command, label, budget, target, limit_s
         self.log_dir = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}_")
-        self.output = open(os.path.join(self.log_dir, "output.txt"), "w")
         argv = [sys.executable, os.path.join(ROOT, command[1]), *command[2:], "--log-dir", self.log_dir]
+        self.output = None
         try:
+            self.output = open(os.path.join(self.log_dir, "output.txt"), "w")
             self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=self.output, stderr=subprocess.STDOUT, env=run_env(),
                                          start_new_session=True, preexec_fn=die_with_parent(os.getpid()))  # fmt: skip
         except BaseException:  # no process (too many open files, a missing interpreter): no directory either
-            self.output.close()
+            if self.output is not None:
+                self.output.close()
             shutil.rmtree(self.log_dir, ignore_errors=True)
             raise
         self.steps: list[int] = []  # global step at the end of each episode
@@ -1002,7 +1014,7 @@ class Worker:
         self.beats: dict[int, float] = {}  # trial number -> when this worker last recorded its heartbeat
         self.failures_in_row, self.next_check, self.waiting_said = 0, 0.0, False
         self.stopping = False  # a Ctrl-C or SIGTERM came: stop at the next step
-        self.suspending = False  # a Ctrl-Z came: pause the runs and stop at the next step
+        self.suspending = self.in_suspend = False  # a Ctrl-Z came: pause the runs and stop at the next step
 
     def run(self) -> None:
         previous = {sig: signal.signal(sig, self.stop_soon) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -1035,6 +1047,10 @@ class Worker:
         self.stopping = True
 
     def suspend_soon(self, signum, frame) -> None:
+        """Ctrl-Z: suspend at the next step, with the runs; a second one (the worker is busy: a slow storage call)
+        stops the worker at once, the runs going on."""
+        if self.suspending and not self.in_suspend:  # (in suspend(), the worker is about to stop anyway)
+            os.kill(os.getpid(), signal.SIGSTOP)
         self.suspending = True
 
     def check_stop(self) -> None:
@@ -1047,12 +1063,13 @@ class Worker:
         """Ctrl-Z: the runs have their own sessions (so that a Ctrl-C reaches only the worker), out of the terminal's
         reach: pause them, stop, and on `fg` (SIGCONT) continue them. Paused, they do not count towards
         --run-timeout; with a database, a stop past twice the heartbeat loses the trials (dropped on `fg`)."""
-        self.suspending = False
+        self.in_suspend = True
         runs = [r for tr in self.active for r in tr.runs if r.returncode is None and not r.paused]
         for run in runs:
             run.pause()
         say(f"suspended with its {len(runs)} running runs; `fg` (or SIGCONT) continues")
         os.kill(os.getpid(), signal.SIGSTOP)  # not SIGTSTP again: that one is dropped in an orphaned process group
+        self.suspending = self.in_suspend = False  # after the stop: a second Ctrl-Z before it is one stop, not two
         for run in runs:
             run.resume()
         say("continued")
@@ -1130,9 +1147,7 @@ class Worker:
                 self.study.tell(trial, state=TrialState.FAIL)
             raise
         self.active.append(tr)
-        attrs = trial.user_attrs
-        origin = next((f" ({word} of trial {attrs[key]})" for key, word in ORIGINS if key in attrs), "")
-        say(f"trial {trial.number} started{origin}: {shlex.join(tr.flags) or '(defaults)'}")
+        say(f"trial {trial.number} started{origin(trial.user_attrs)}: {shlex.join(tr.flags) or '(defaults)'}")
         return tr
 
     def finish(self, tr: TrialRun, outcome: str) -> None:
@@ -1267,7 +1282,7 @@ def write_report(study, setup: Setup, label: str, out_dir: str) -> str:
         if t.state == TrialState.PRUNED and t.intermediate_values:
             step = max(t.intermediate_values)
             value = f"({t.intermediate_values[step]:.4g} at {step:,})"
-        note = next((f" ({word} of {t.user_attrs[key]})" for key, word in ORIGINS if key in t.user_attrs), "")
+        note = origin(t.user_attrs).replace(" of trial ", " of ")
         lines.append(f"| {t.number}{note} | {t.state.name.lower()} | {value} | {t.user_attrs.get('env_steps', 0):,} | "
                      f"`{t.user_attrs.get('flags', '') or '(defaults)'}` |")  # fmt: skip
     lines += ["", "## Parameter importances", "", *importance_lines(study, len(complete))]

@@ -433,7 +433,7 @@ def test_signal_while_a_run_starts_leaves_nothing(tmp_path):
     wait_dead([pid], timeout=1)
     assert not run_dirs(tmp_path)
     states = by_state(journal_study(journal, "s"))
-    assert [t.number for t in states["FAIL"]] == [0] and states["WAITING"][0].user_attrs == {"rerun_of": 0}
+    assert [t.number for t in states["FAIL"]] == [0] and states["WAITING"][0].user_attrs == {"rerun_of": 0, "reruns": 1}
     # A deliberate stop uses up no retry: stopped again, the rerun is queued again, not "not retried again".
     args = [*TINY, "--seeds", "1", "--study", "s", "--storage", journal, "--trials", "1"]
     again = Worker(tmp_path, "again", *args)
@@ -450,6 +450,35 @@ def test_signal_while_a_run_starts_leaves_nothing(tmp_path):
     assert not run_dirs(tmp_path)
 
 
+def test_retry_and_rerun_rules(tmp_path, capsys):
+    """retry() on its own: a worker's death uses up a trial's one retry; a deliberate stop does not, up to
+    MAX_RERUNS stops in a row (SIGTERM may be a scheduler's, again and again), after which a stop counts too; a
+    retry stopped deliberately stays a retry. The start line and the report name both origins."""
+    tune = load_tune()
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(tmp_path / "r.journal")))
+    study = optuna.create_study(study_name="r", storage=storage)
+
+    def end(counts: bool) -> dict | None:
+        """Run the next trial (the queued one, if any), fail it as a stop or a death; what is queued after it."""
+        trial = study.ask()
+        trial.suggest_float("x", 0.0, 1.0)
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        tune.retry(study, study.get_trials()[-1], "why", counts=counts)
+        waiting = [t for t in study.get_trials() if t.state.name == "WAITING"]
+        return waiting[0].user_attrs if waiting else None
+
+    assert end(counts=False) == {"rerun_of": 0, "reruns": 1}
+    assert end(counts=False) == {"rerun_of": 1, "reruns": 2}
+    assert end(counts=False) == {"rerun_of": 2, "reruns": 3}
+    assert tune.MAX_RERUNS == 3 and end(counts=False) == {"reruns": 3, "retry_of": 3}  # the fourth stop counts
+    assert end(counts=False) is None  # a retry stopped once more than MAX_RERUNS: failed for good
+    assert "trial 4 (a retry of trial 3): why; marked failed, not retried again" in capsys.readouterr().out
+    assert end(counts=True) == {"retry_of": 5}
+    assert end(counts=False) == {"retry_of": 5, "rerun_of": 6, "reruns": 1}
+    assert tune.origin(study.get_trials()[-1].user_attrs) == " (rerun of trial 6, retry of trial 5)"
+    assert end(counts=True) is None  # a rerun of a retry that dies: the retry is used up
+
+
 def state(pid: int) -> str:
     with open(f"/proc/{pid}/stat") as f:
         return f.read().rsplit(")", 1)[1].split()[0]
@@ -460,16 +489,15 @@ def test_ctrl_z_pauses_the_runs_too(tmp_path):
     both, and the time stopped does not count towards --run-timeout: stopped for longer, the trial completes."""
     journal = str(tmp_path / "z.journal")
     w = Worker(tmp_path, "z", *TINY, "--seeds", "1", "--study", "z", "--storage", journal, "--trials", "1",
-               "--run-timeout", "6")  # fmt: skip
+               "--run-timeout", "10")  # fmt: skip
     run = int(w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))
-    time.sleep(0.5)
     w.proc.send_signal(signal.SIGTSTP)
     w.wait_for(r"suspended with its 1 running runs; `fg` \(or SIGCONT\) continues")
     deadline = time.time() + 5
     while state(w.proc.pid) != "T" and time.time() < deadline:
         time.sleep(0.05)
     assert state(w.proc.pid) == "T" and state(run) == "T"
-    time.sleep(7)  # past --run-timeout
+    time.sleep(11)  # past --run-timeout
     assert state(w.proc.pid) == "T" and state(run) == "T"
     w.proc.send_signal(signal.SIGCONT)
     out = w.finish()
