@@ -35,7 +35,8 @@ A worker that dies mid-trial: with a database, Optuna's heartbeat marks its tria
 every trial records its worker's host and pid, and a worker that finds a running trial of this host whose
 worker process is gone fails it and queues it again. Either way a trial is retried once (a deliberate stop
 uses up no retry). A worker that was only paused past the heartbeat (a suspended laptop, a database outage)
-drops that trial when it goes on; Ctrl-Z pauses its runs with it. A worker that stops (Ctrl-C, SIGTERM, an
+drops that trial when it goes on; Ctrl-Z pauses its runs with it. A worker that loses the database keeps its runs
+going and tries again every second, for up to 10 minutes. A worker that stops (Ctrl-C, SIGTERM, an
 error) kills its runs, removes their directories and queues its trials again; a run past --run-timeout is
 taken as hung and fails its trial.
 """
@@ -73,6 +74,8 @@ CHECKPOINTS = 10  # intermediate values at 10%, 20%, ..., 90% of the budget
 TARGET_WINDOW = 20  # the scripts' --target-window default: R20, as in the report
 FINAL_EPISODES = 100  # without --target: the mean of the last 100 training episodes
 POLL_S = 0.25  # how often runs are read: a run passes a checkpoint by at most this before it can be paused
+OUTAGE_POLL_S = 1.0  # while the database is unreachable, a try every second
+OUTAGE_LIMIT_S = 600.0  # ... and after 10 minutes the worker stops (its trials are lost by then: the heartbeat)
 MAX_RERUNS = 3  # deliberate stops a trial may have before a stop uses up its retry
 TMP_PREFIX = "ppo_tune_"  # run directories are <tmp>/ppo_tune_<worker pid>_*: a dead worker's can be found
 # Flags tune.py sets itself on every run; --space and --fixed may not name them.
@@ -846,6 +849,7 @@ class TrialRun:
         self.reported = 0  # checkpoints done
         self.pruned_at: tuple[int, float] | None = None  # (step, value) of the checkpoint that pruned it
         self.failure: str | None = None  # why it failed, once it has
+        self.outcome: str | None = None  # 'complete', 'pruned' or 'failed', once found
         trial.set_user_attr("worker", worker)
         trial.set_user_attr("flags", shlex.join(self.flags))
         trial.set_user_attr("commands", [shlex.join(c) for c in self.commands])  # no --log-dir, no password
@@ -893,7 +897,13 @@ class TrialRun:
 
     def poll(self) -> str | None:
         """Read the runs, report the checkpoints every run has passed; 'pruned', 'failed' (with self.failure),
-        'complete' or None. Storage errors propagate (UpdateFinishedTrialError: another worker failed it)."""
+        'complete' or None. Storage errors propagate (UpdateFinishedTrialError: another worker failed it); an
+        outcome, once found, stays, for the worker to store again after a storage error."""
+        if self.outcome is None:
+            self.outcome = self.read()
+        return self.outcome
+
+    def read(self) -> str | None:
         for run in self.runs:
             if run.returncode is None:
                 run.poll()
@@ -907,15 +917,13 @@ class TrialRun:
         while (k := self.checkpoint()) is not None:
             if self.pending() or not all(run.reached(run.checkpoint_step(k)) for run in self.runs):
                 break
+            value, step = self.value(k), self.setup.report_step(k)
+            if not math.isnan(value):  # NaN: no episode has ended yet in some run
+                self.trial.report(value, step)  # (a storage error here: reported again on the next poll)
+                if self.trial.should_prune():
+                    self.pruned_at = (step, value)
+                    return "pruned"
             self.reported += 1
-            value = self.value(k)
-            if math.isnan(value):  # no episode has ended yet in some run
-                continue
-            step = self.setup.report_step(k)
-            self.trial.report(value, step)
-            if self.trial.should_prune():
-                self.pruned_at = (step, value)
-                return "pruned"
         if not self.pending() and all(r.returncode is not None for r in self.runs):
             if math.isnan(self.value()):
                 empty = [r.label for r in self.runs if not r.returns]
@@ -991,6 +999,24 @@ class Stop(Exception):
     """Trials keep failing: the worker stops (exit 1)."""
 
 
+class DatabaseLost(Stop):
+    """The database stayed unreachable for OUTAGE_LIMIT_S: the worker stops (exit 1)."""
+
+
+def outage(error: BaseException | None) -> bool:
+    """Is this a lost connection to the database (server down or restarting, network cut), anywhere in the chain
+    of causes? Optuna wraps SQLAlchemy's errors in StorageInternalError."""
+    import sqlalchemy.exc
+
+    while error is not None:
+        if isinstance(error, (sqlalchemy.exc.OperationalError, sqlalchemy.exc.InterfaceError)):
+            return True
+        if getattr(error, "connection_invalidated", False):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
 def worker_identity() -> dict:
     return {"host": socket.gethostname(), "pid": os.getpid(), "start": process_start(os.getpid())}
 
@@ -1015,6 +1041,7 @@ class Worker:
         self.failures_in_row, self.next_check, self.waiting_said = 0, 0.0, False
         self.stopping = False  # a Ctrl-C or SIGTERM came: stop at the next step
         self.suspending = self.in_suspend = False  # a Ctrl-Z came: pause the runs and stop at the next step
+        self.outage_since: float | None = None  # when the database became unreachable, while it is
 
     def run(self) -> None:
         previous = {sig: signal.signal(sig, self.stop_soon) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -1024,10 +1051,21 @@ class Worker:
             reap_dead_workers(self.study, self.storage, self.me)
             while True:
                 self.check_stop()
-                self.beat()
-                self.poll_trials()
-                self.fill_slots()
-                if self.done():
+                try:
+                    self.beat()
+                    self.poll_trials()
+                    self.fill_slots()
+                    done = self.done()
+                except Exception as e:
+                    if not (self.database and outage(e)):
+                        raise
+                    self.database_lost(e)
+                    time.sleep(OUTAGE_POLL_S)
+                    continue
+                if self.outage_since is not None:
+                    say(f"database reachable again after {time.monotonic() - self.outage_since:.0f} s")
+                    self.outage_since = None
+                if done:
                     return
                 time.sleep(POLL_S)
                 self.check_stop()
@@ -1037,6 +1075,19 @@ class Worker:
             finally:
                 for sig, handler in previous.items():
                     signal.signal(sig, handler)
+
+    def database_lost(self, error: BaseException) -> None:
+        """A lost database: the runs go on (they need none), the worker tries again every OUTAGE_POLL_S seconds and
+        says so once; back within the heartbeat's grace period, nothing is lost. After OUTAGE_LIMIT_S it stops."""
+        cause = error
+        while cause.__cause__ is not None:
+            cause = cause.__cause__
+        text = mask(str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__)
+        if self.outage_since is None:
+            self.outage_since = time.monotonic()
+            say(f"database unreachable ({text}); the runs go on, trying again every {OUTAGE_POLL_S:g} s")
+        elif time.monotonic() - self.outage_since > OUTAGE_LIMIT_S:
+            raise DatabaseLost(f"the database was unreachable for {OUTAGE_LIMIT_S:g} s, the last error: {text}")
 
     def stop_soon(self, signum, frame) -> None:
         """Ctrl-C, SIGTERM: stop between two steps, not in the middle of starting a run (which would leave its
@@ -1218,7 +1269,8 @@ class Worker:
             return
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        why = {KeyboardInterrupt: "its worker was stopped", Stop: "its worker stopped after 3 failed trials"}.get(
+        why = {KeyboardInterrupt: "its worker was stopped", Stop: "its worker stopped after 3 failed trials",
+               DatabaseLost: "its worker lost the database"}.get(
             type(error), f"its worker stopped on an error ({type(error).__name__})")  # fmt: skip
         for tr in self.active:
             tr.close(kill=True)

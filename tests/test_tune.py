@@ -266,8 +266,9 @@ def postgres():
     pg = lambda name, *args: subprocess.run([*as_user, os.path.join(bindir, name), *args], check=True,  # noqa: E731
                                             capture_output=True, text=True, cwd=base)  # fmt: skip
     pg("initdb", "-D", data, "-U", "admin", "--auth-local=trust", "--auth-host=scram-sha-256")
-    pg("pg_ctl", "-D", data, "-l", os.path.join(base, "log"), "-w", "-o",
-       f"-c listen_addresses=127.0.0.1 -p {port} -k {base}", "start")  # fmt: skip
+    start = lambda: pg("pg_ctl", "-D", data, "-l", os.path.join(base, "log"), "-w", "-o",  # noqa: E731
+                       f"-c listen_addresses=127.0.0.1 -p {port} -k {base}", "start")  # fmt: skip
+    start()
     password = "tune-" + secrets.token_hex(8)
     try:
         with psycopg.connect(host=base, port=port, user="admin", dbname="postgres", autocommit=True) as conn:
@@ -282,7 +283,8 @@ def postgres():
 
         yield {"url": f"postgresql+psycopg://tuner:{password}@127.0.0.1:{port}/optuna",
                "bare": f"postgresql+psycopg://tuner@127.0.0.1:{port}/optuna",
-               "password": password, "dump": dump}  # fmt: skip
+               "password": password, "dump": dump, "start": start,
+               "stop": lambda: pg("pg_ctl", "-D", data, "-w", "stop", "-m", "fast")}  # fmt: skip
     finally:
         pg("pg_ctl", "-D", data, "stop", "-m", "immediate")
         shutil.rmtree(base, ignore_errors=True)
@@ -377,6 +379,33 @@ def test_paused_worker_postgresql(tmp_path, postgres):
         assert "PATH=" in env and postgres["password"] not in env and "TUNE_STORAGE" not in env
         assert "PGPASSWORD" not in env
     check_no_password(postgres, out_a, out_b)
+
+
+def test_lost_database_postgresql(tmp_path, postgres):
+    """The server stops mid-trial (its clients disconnected) and starts again 5 s later, within the heartbeat's
+    grace period: the worker says so in a line and its runs go on; back, it says so and finishes the study, no
+    trial failed or run twice."""
+    args = [*TINY, "--seeds", "1", "--study", "pglost", "--trials", "2", "--heartbeat", "30"]
+    w = Worker(tmp_path, "w", *args, env={"TUNE_STORAGE": postgres["url"]})
+    w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)")
+    postgres["stop"]()
+    try:
+        w.wait_for(r"database unreachable \(.+\); the runs go on, trying again every 1 s\n", timeout=60)
+        time.sleep(5)
+        assert w.proc.poll() is None
+    finally:
+        postgres["start"]()
+    w.wait_for(r"database reachable again after \d+ s")
+    out = w.finish()
+    assert out.count("database unreachable") == 1 and "Traceback" not in out, out
+    assert not re.search(r"trial \d+ failed|marked failed", out), out
+    states = by_state(optuna.load_study(study_name="pglost", storage=postgres["url"]))
+    assert not states["FAIL"] and not states["RUNNING"] and not states["WAITING"]
+    assert [len(t.user_attrs["runs"]) for t in states["COMPLETE"]] == [1, 1]
+    assert len(w.started_trials()) == 2
+    wait_dead(w.run_pids(), timeout=1)
+    assert not run_dirs(tmp_path)
+    check_no_password(postgres, out)
 
 
 # %% Faults on one machine
@@ -730,6 +759,24 @@ def test_worker_steps_when_another_worker_failed_the_trial(tmp_path, capsys):
     study.ask = lambda: (trial := ask(), fail(trial))[0]
     assert worker.new_trial() is None and worker.active == []
     assert DROPPED.format(1) in capsys.readouterr().out
+
+
+def test_a_trials_outcome_stays_for_a_second_poll(tmp_path):
+    """A storage error between finding a trial's outcome and storing it (the database lost there) makes the worker
+    poll the trial again: it must find the same outcome, not read its ended runs anew (a run that failed with an
+    error has ended, and would read as a trial with no episodes)."""
+    tune = load_tune()
+    setup = tune.Setup("ppo_discrete.py", ["CartPole-v1"], None, 1000, 1, [["learning-rate", "float", [1e-4, 1e-3]]],
+                       "--num-envs 0")  # fmt: skip
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(tmp_path / "o.journal")))
+    study = optuna.create_study(study_name="o", storage=storage, direction="maximize")
+    tr = tune.TrialRun(study.ask(), setup, tune.worker_identity(), None)
+    run = tr.start_next()
+    run.proc.wait(60)
+    assert tr.poll() == "failed" and "exit 2: ppo_discrete.py: error: --num-envs must be > 0" in tr.failure
+    failure = tr.failure
+    assert tr.poll() == "failed" and tr.failure == failure
+    tr.close(kill=True)
 
 
 # %% Bad input
