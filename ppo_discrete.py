@@ -64,11 +64,11 @@ class Args:
     """Decay the learning rate linearly to 0 over `total_timesteps`."""
     gamma: float = 0.99
     """Discount factor. Typical: 0.9 (short-horizon control) to 0.999."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = 0.97
     """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, high variance)."""
-    num_minibatches: int = 4
+    num_minibatches: int = 16
     """Minibatches per epoch; must divide `num_envs * num_steps`."""
-    update_epochs: int = 10
+    update_epochs: int = 8
     """Passes over each rollout (K in the paper). Typical: 3 to 20."""
     norm_adv: bool = True
     """Normalize advantages to zero mean, unit std within each minibatch."""
@@ -76,7 +76,7 @@ class Args:
     """Surrogate clipping epsilon: the probability ratio is kept within [1 - eps, 1 + eps]. Typical: 0.1 to 0.3."""
     clip_vloss: bool = False
     """Also clip the value-function update to `clip_coef` around the rollout's value predictions."""
-    ent_coef: float = 0.0
+    ent_coef: float = 0.004
     """Entropy bonus coefficient (c2 in the paper). Typical: 0 to 0.01."""
     vf_coef: float = 0.5
     """Value loss coefficient (c1 in the paper)."""

@@ -23,8 +23,9 @@ CONTINUOUS_ONLY = {"norm_reward", "init_log_std"}
 # benchmark/README.md). Observation normalization helps Pendulum and costs Acrobot a few points of final return,
 # so it is on for continuous control only; the continuous defaults are the MuJoCo preset (one env x 2048 steps,
 # 256x256 ReLU networks), which the discrete envs' short episodes and small networks do not want.
-DEFAULTS_MAY_DIFFER = {"env", "exp_name", "num_envs", "num_steps", "num_minibatches", "learning_rate", "gamma",
-                       "hidden_sizes", "activation", "norm_obs"}  # fmt: skip
+DEFAULTS_MAY_DIFFER = {"env", "exp_name", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                       "learning_rate", "gamma", "gae_lambda", "ent_coef", "hidden_sizes", "activation",
+                       "norm_obs"}  # fmt: skip
 
 
 def args_fields(path: str) -> dict:

@@ -35,7 +35,7 @@ def needs_optuna():
 TUNE = os.path.join(ROOT, "benchmark", "tune.py")
 # 2 seeds x 2,048 CartPole steps a trial, a run in about 3 s (most of it importing torch)
 TINY = ["--script", "ppo_discrete.py", "--env", "CartPole-v1", "--total-timesteps", "2048", "--seeds", "2",
-        "--space", "learning-rate=loguniform:1e-4:3e-3", "num-minibatches=choice:1,2,4",
+        "--space", "learning-rate=loguniform:1e-4:3e-3", "num-minibatches=choice:1,2,4,16",
         "--fixed", "--num-envs 2 --num-steps 64 --update-epochs 2"]  # fmt: skip
 
 
@@ -156,9 +156,9 @@ def test_two_workers_share_a_journal(tmp_path):
     assert not run_dirs(tmp_path)
     assert "--learning-rate 1 is outside the searched 0.0001 to 0.003: it runs with 0.003" in a.text() + b.text()
     trials = study.get_trials()
-    first = [{"learning-rate": 0.0025, "num-minibatches": "4"}, {"learning-rate": 0.003, "num-minibatches": "2"}]
+    first = [{"learning-rate": 0.0025, "num-minibatches": "16"}, {"learning-rate": 0.003, "num-minibatches": "2"}]
     assert [t.params for t in trials[:2]] == first  # ppo_discrete.py's defaults, then the flag set
-    assert trials[0].user_attrs["flags"] == "--learning-rate 0.0025 --num-minibatches 4"
+    assert trials[0].user_attrs["flags"] == "--learning-rate 0.0025 --num-minibatches 16"
     assert trials[2:] and all(t.params not in first for t in trials[2:])  # sampled
     again = subprocess.run([sys.executable, TUNE, *args], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert again.returncode == 0 and "this worker is done" in again.stdout, again.stderr
@@ -517,8 +517,21 @@ def test_ctrl_z_pauses_the_runs_too(tmp_path):
     """Ctrl-Z (SIGTSTP) stops the worker and its runs, which have sessions of their own; `fg` (SIGCONT) continues
     both, and the time stopped does not count towards --run-timeout: stopped for longer, the trial completes."""
     journal = str(tmp_path / "z.journal")
-    w = Worker(tmp_path, "z", *TINY, "--seeds", "1", "--study", "z", "--storage", journal, "--trials", "1",
-               "--run-timeout", "10")  # fmt: skip
+    w = Worker(
+        tmp_path,
+        "z",
+        *TINY,
+        "--seeds",
+        "1",
+        "--study",
+        "z",
+        "--storage",
+        journal,
+        "--trials",
+        "1",
+        "--run-timeout",
+        "25",
+    )  # fmt: skip (a run takes 3 s alone, over 10 s on a loaded machine)
     run = int(w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))
     w.proc.send_signal(signal.SIGTSTP)
     w.wait_for(r"suspended with its 1 running runs; `fg` \(or SIGCONT\) continues")
@@ -526,7 +539,7 @@ def test_ctrl_z_pauses_the_runs_too(tmp_path):
     while state(w.proc.pid) != "T" and time.time() < deadline:
         time.sleep(0.05)
     assert state(w.proc.pid) == "T" and state(run) == "T"
-    time.sleep(11)  # past --run-timeout
+    time.sleep(26)  # past --run-timeout
     assert state(w.proc.pid) == "T" and state(run) == "T"
     w.proc.send_signal(signal.SIGCONT)
     out = w.finish()
