@@ -517,21 +517,9 @@ def test_ctrl_z_pauses_the_runs_too(tmp_path):
     """Ctrl-Z (SIGTSTP) stops the worker and its runs, which have sessions of their own; `fg` (SIGCONT) continues
     both, and the time stopped does not count towards --run-timeout: stopped for longer, the trial completes."""
     journal = str(tmp_path / "z.journal")
-    w = Worker(
-        tmp_path,
-        "z",
-        *TINY,
-        "--seeds",
-        "1",
-        "--study",
-        "z",
-        "--storage",
-        journal,
-        "--trials",
-        "1",
-        "--run-timeout",
-        "25",
-    )  # fmt: skip (a run takes 3 s alone, over 10 s on a loaded machine)
+    # --run-timeout 25: a run takes 3 s alone, over 10 s on a loaded machine
+    w = Worker(tmp_path, "z", *TINY, "--seeds", "1", "--study", "z", "--storage", journal, "--trials", "1",
+               "--run-timeout", "25")  # fmt: skip
     run = int(w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)").group(1))
     w.proc.send_signal(signal.SIGTSTP)
     w.wait_for(r"suspended with its 1 running runs; `fg` \(or SIGCONT\) continues")
