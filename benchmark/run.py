@@ -3,7 +3,7 @@
 Usage:
     python benchmark/run.py --suite defaults --workers 2     # our defaults: CartPole, Acrobot, LunarLander,
                                                              #   Pendulum, LunarLanderContinuous
-    python benchmark/run.py --suite beyond --workers 1       # continuous defaults, new and old, on unnamed envs
+    python benchmark/run.py --suite beyond --workers 1       # both scripts, new and old defaults, on unnamed envs
     python benchmark/run.py --suite report --seeds 5         # the report's configurations on our flags
     python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, 1M steps (long)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
