@@ -114,10 +114,10 @@ def defaults_suite(seeds: int | None) -> list[Experiment]:
     return [
         Experiment(
             "cartpole", "ppo_discrete.py", "CartPole-v1", ["--target-return", "500"], seeds or 10, 500.0, True, **first
-        ),  # fmt: skip
+        ),
         Experiment(
             "acrobot", "ppo_discrete.py", "Acrobot-v1", ["--total-timesteps", "500000"], seeds or 5, -80.0, **first
-        ),  # fmt: skip
+        ),
         Experiment(
             "lunarlander",
             "ppo_discrete.py",
@@ -126,10 +126,10 @@ def defaults_suite(seeds: int | None) -> list[Experiment]:
             seeds or 5,
             200.0,
             **first,
-        ),  # fmt: skip
+        ),
         Experiment(
             "pendulum", "ppo_continuous.py", "Pendulum-v1", ["--target-return", "-200"], seeds or 10, -200.0, True
-        ),  # fmt: skip
+        ),
         Experiment(
             "lunarlandercontinuous",
             "ppo_continuous.py",
@@ -137,7 +137,7 @@ def defaults_suite(seeds: int | None) -> list[Experiment]:
             ["--total-timesteps", "1000000"],
             seeds or 3,
             200.0,
-        ),  # fmt: skip
+        ),
     ]
 
 
