@@ -530,13 +530,16 @@ def as_numpy(net: nn.Sequential):
 
 @contextlib.contextmanager
 def stop_on_signal():
-    """Ctrl-C or SIGTERM: stop after this iteration, with a checkpoint; a second one aborts. Yields the names."""
+    """Ctrl-C or SIGTERM: stop after this iteration, with a checkpoint; a second one aborts at once. Yields the
+    names."""
     received: list[str] = []
 
     def on_signal(signum, frame):
-        if received:
-            raise KeyboardInterrupt
-        received.append(signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        if received:  # a line, not a traceback; os.write, as print may be mid-write to stderr already
+            os.write(2, f"\n{SCRIPT}: a second {name}: aborted, no checkpoint written\n".encode())
+            raise SystemExit(128 + signum)  # the shell's code for death by that signal
+        received.append(name)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

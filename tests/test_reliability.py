@@ -58,7 +58,7 @@ def test_save_every_writes_checkpoints_during_training(kind, tmp_path):
 def test_second_signal_aborts_at_once(kind, first, second, tmp_path):
     """The first Ctrl-C or SIGTERM asks for a stop after the iteration; the second aborts at once: within seconds
     of it the process is gone, in the middle of a rollout of a million steps (about a minute's work before the
-    iteration could end), without the checkpoint a clean stop writes."""
+    iteration could end), without the checkpoint a clean stop writes, saying so in a line."""
     flags = ["--env", "CartPole-v1" if kind == "discrete" else "Pendulum-v1", "--num-envs", "1", "--num-steps",
              "1000000", "--num-minibatches", "1", "--total-timesteps", "2000000", "--hidden-sizes", "16", "16",
              "--log-dir", str(tmp_path)]  # fmt: skip
@@ -76,7 +76,9 @@ def test_second_signal_aborts_at_once(kind, first, second, tmp_path):
         out, err = proc.communicate(timeout=15)  # the iteration alone would take far longer
     finally:
         proc.kill()
-    assert proc.returncode != 0 and "KeyboardInterrupt" in err, err[-2000:]
+    # One line and the shell's code for death by that signal (130, 143), not a traceback.
+    assert proc.returncode == 128 + second and "Traceback" not in err, err[-2000:]
+    assert f"a second {second.name}: aborted, no checkpoint written" in err, err[-2000:]
     assert "received: stopped at step" not in out and not glob.glob(str(tmp_path / "*" / "agent.pt"))
 
 
