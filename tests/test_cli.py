@@ -403,3 +403,49 @@ def test_box2d_extra_runs_lunarlander(kind, env, tmp_path):
     rows = read_episodes(run_dir)
     assert rows and all(int(r["terminated"]) + int(r["truncated"]) == 1 for r in rows)
     assert "eval: 1 episodes" in out.stdout
+
+
+def readme_default(cell: str):
+    """A flags-table cell of README.md as the value it claims: on/off, a number (100,000; 2.5e-3), a tuple of
+    widths ("64 64"), a name ("auto (cpu)": auto), or None for "off" on a flag that takes a value."""
+    cell = re.sub(r" \(.*\)$", "", cell.strip())
+    if cell in ("on", "off"):
+        return cell == "on"
+    if re.fullmatch(r"\d+( \d+)+", cell):
+        return tuple(int(w) for w in cell.split())
+    try:
+        return float(cell.replace(",", ""))
+    except ValueError:
+        return cell
+
+
+def test_readme_flags_table_states_the_defaults():
+    """Every default README.md's flags table gives is the one `Args` has, in each script ("same": as the
+    discrete one, "(none)": the flag is not in that script), and every flag of `Args` is in the table but the few
+    named below, which change no default anyone tunes."""
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    table = readme.split("| flag | discrete default | continuous default | meaning |", 1)[1].split("\n\n", 1)[0]
+    defaults = {kind: dataclasses.asdict(SCRIPTS[kind].Args()) for kind in FILES}
+    listed = set()
+    for row in table.strip().splitlines()[1:]:
+        flags_cell, *values, _ = (c.strip() for c in row.strip("|").split("|"))
+        names = [f[2:].replace("-", "_") for f in re.findall(r"`(--[a-z-]+)`", flags_cell)]
+        listed.update(names)
+        values[1] = values[0] if values[1] == "same" else values[1]
+        for kind, cell in zip(FILES, values, strict=True):
+            parts = [cell] if len(names) == 1 else re.split(r", | x ", cell)
+            assert len(parts) == len(names), row
+            for name, part in zip(names, parts, strict=True):
+                if part == "(none)":
+                    assert name not in defaults[kind], f"README: --{name} is not in {FILES[kind]}, yet it is"
+                    continue
+                claimed, actual = readme_default(part), defaults[kind][name]
+                if claimed is False and actual is None:  # "off" for a flag with a value: not set
+                    continue
+                if isinstance(claimed, float) and not isinstance(actual, bool):
+                    assert claimed == pytest.approx(actual), f"README: {FILES[kind]} {name} {part}, Args {actual}"
+                else:
+                    assert claimed == actual, f"README: {FILES[kind]} {name} {part}, Args {actual}"
+    unlisted = {"seed", "torch_deterministic", "clip_vloss", "norm_adv", "max_grad_norm", "exp_name", "log_dir",
+                "save_every", "resume", "eval_checkpoint", "capture_video"}  # fmt: skip
+    assert set(defaults["continuous"]) - listed <= unlisted
