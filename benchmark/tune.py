@@ -410,7 +410,7 @@ class Setup:
     fixed: str
     references: list[float] | None = None  # several envs, no target: the returns that normalize to 1
     baselines: list[float] | None = None  # ... and a random policy's: 0 (measured once, by the study's creator)
-    enqueue: list[str] | None = None  # --enqueue: flag sets the study's creator enqueued as its first trials
+    enqueue: list[str] | None = None  # --enqueue: the flag sets enqueued, by its creator and on resumes
 
     @property
     def direction(self) -> str:
@@ -612,12 +612,23 @@ def open_study(storage, name: str, setup: Setup, enqueue: list[dict], pruner: st
         stored = stored_setup(study, remove, wait=True)
         mine, theirs = asdict(setup), asdict(stored)
         for key, value in json.loads(json.dumps(mine)).items():  # lists and tuples alike
-            if key != "baselines" and value != theirs[key]:
+            if key not in ("baselines", "enqueue") and value != theirs[key]:
                 flag = {"envs": "env", "targets": "target", "space": "space (or --grid/--compare)",
                         "references": "reference"}.get(key, key.replace("_", "-"))  # fmt: skip
                 fail(f"study {name!r} exists with --{flag} {theirs[key]} (this command: {value}); use another "
                      "--study or the same flags")  # fmt: skip
-        return study, stored  # resumed or joined: its trials were enqueued when it was made
+        # Resumed or joined: its flag sets were enqueued when it was made; one new to it is enqueued now, once.
+        known = stored.enqueue or []
+        given = zip(setup.enqueue, enqueue, strict=True) if setup.enqueue else []  # --grid, --compare: none
+        added = [(flags, params) for flags, params in given if flags not in known]
+        for flags, params in added:
+            study.enqueue_trial(params, user_attrs={"enqueued": flags})
+        if added:
+            stored.enqueue = [*known, *(flags for flags, _ in added)]
+            study.set_user_attr("config", asdict(stored))
+            say(f"--enqueue: {len(added)} flag set(s) new to this study, enqueued: "
+                + ", ".join(repr(flags) for flags, _ in added))  # fmt: skip
+        return study, stored
     study.set_user_attr("creator", me)  # so that a worker waiting for the configuration sees if this one died
     if setup.baselines is None and setup.references:
         setup.baselines = [random_return(env) for env in setup.envs]
