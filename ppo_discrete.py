@@ -56,7 +56,7 @@ class Args:
     """Environment steps to train for, summed over all parallel envs."""
     num_envs: int = 8
     """Parallel environments; one rollout collects `num_envs * num_steps` transitions."""
-    num_steps: int = 128
+    num_steps: int = 64
     """Steps each environment takes per rollout (the horizon T of the paper). Typical: 16 to 2048."""
     learning_rate: float = 2.5e-3
     """Adam learning rate (shared by actor and critic). Typical: 1e-4 to 3e-3."""
@@ -66,7 +66,7 @@ class Args:
     """Discount factor. Typical: 0.9 (short-horizon control) to 0.999."""
     gae_lambda: float = 0.97
     """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, high variance)."""
-    num_minibatches: int = 32
+    num_minibatches: int = 16
     """Minibatches per epoch; must divide `num_envs * num_steps`."""
     update_epochs: int = 8
     """Passes over each rollout (K in the paper). Typical: 3 to 20."""
