@@ -530,8 +530,7 @@ def as_numpy(net: nn.Sequential):
 
 @contextlib.contextmanager
 def stop_on_signal():
-    """Ctrl-C or SIGTERM: stop after this iteration, with a checkpoint; a second one aborts at once. Yields the
-    names."""
+    """Ctrl-C or SIGTERM: stop after this iteration, with a checkpoint; a second one aborts. Yields the names."""
     received: list[str] = []
 
     def on_signal(signum, frame):
