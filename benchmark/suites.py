@@ -123,12 +123,13 @@ def defaults_suite(seeds: int | None) -> list[Experiment]:
     ]
 
 
-# env, target, first seed: the preset was found on HalfCheetah, Hopper and Walker2d (seed 1); Humanoid-v5 was
-# probed on seeds 1 and 2 (results/mujoco-v5-probes), so its seeds start at 101.
+# env, target, first seed: the preset was found on HalfCheetah, Hopper and Walker2d (seed 1); Ant-v5 and
+# Humanoid-v5 were probed on seeds 1 and 2 (results/mujoco-v5-probes), so their seeds start at 101.
 MUJOCO = (
     ("HalfCheetah-v5", 5000.0, 1),
     ("Hopper-v5", 2500.0, 1),
     ("Walker2d-v5", 3500.0, 1),
+    ("Ant-v5", 2000.0, 101),
     ("Humanoid-v5", 700.0, 101),
 )
 
