@@ -60,6 +60,9 @@ SCRIPT = "ppo_discrete.py"
 class Args:
     env: str = "CartPole-v1"
     """Gymnasium environment id, with a Discrete action space and a flat Box observation space."""
+    env_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)
+    """Keyword arguments for the env, as KEY VALUE pairs: `--env-kwargs
+    include_cfrc_ext_in_observation False` leaves the contact forces out of Ant-v5's observation."""
     seed: int = 1
     """Seed for the envs, torch, numpy and Python's `random`: same seed, same run (on CPU)."""
     total_timesteps: int = 100_000
@@ -118,8 +121,8 @@ class Args:
     with the same seed match exactly either way (the call, 2 s of imports, is skipped there)."""
     vectorization: Literal["auto", "native", "sync", "async"] = "auto"
     """`native`: the env's batched implementation (CartPole has one); `sync`: one process;
-    `async`: a process per env, only for slow envs. `auto`: native where the env has one,
-    else sync."""
+    `async`: a process per env, only for slow envs. `auto`: native where the env has one
+    and `--env-kwargs` is empty, else sync."""
     target_return: float | None = None
     """Stop once the mean return of the last `target_window` training episodes reaches this
     (CartPole-v1: 500)."""
@@ -158,15 +161,22 @@ class Args:
 
 
 # %% Envs
-def make_envs(env_id: str, num_envs: int, vectorization: str = "auto") -> gym.vector.VectorEnv:
-    """`num_envs` copies of the env, stepped as one. Gymnasium's default autoreset (NEXT_STEP)."""
+def make_envs(
+    env_id: str,
+    env_kwargs: dict,
+    num_envs: int,
+    vectorization: str = "auto",
+) -> gym.vector.VectorEnv:
+    """`num_envs` copies of the env, made with `env_kwargs`, stepped as one. Gymnasium's default
+    autoreset (NEXT_STEP)."""
     if vectorization == "auto":
+        # A batched implementation takes its own keyword arguments, not the env's: it gets none.
         has_native = gym.spec(env_id).vector_entry_point is not None
-        vectorization = "native" if has_native else "sync"
+        vectorization = "native" if has_native and not env_kwargs else "sync"
     if vectorization == "native":
         # A batched implementation steps all envs at once: CartPole about 10x faster.
         return gym.make_vec(env_id, num_envs, vectorization_mode="vector_entry_point")
-    return gym.make_vec(env_id, num_envs, vectorization_mode=vectorization)
+    return gym.make_vec(env_id, num_envs, vectorization_mode=vectorization, **env_kwargs)
 
 
 # %% Agent
@@ -587,7 +597,7 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     num_iterations = args.total_timesteps // (args.num_envs * args.num_steps)
     seed_everything(args.seed, args.torch_deterministic and device.type != "cpu", args.threads)
     generator = torch.Generator(device=device).manual_seed(args.seed)  # minibatch shuffles
-    envs = make_envs(args.env, args.num_envs, args.vectorization)
+    envs = make_envs(args.env, args.env_kwargs, args.num_envs, args.vectorization)
     obs_dim = envs.single_observation_space.shape[0]
     num_actions = int(envs.single_action_space.n)
     agent = Agent(obs_dim, num_actions, args.hidden_sizes, args.activation).to(device)
@@ -711,27 +721,32 @@ def check_args(args: Args) -> None:
         fail("--resume and --eval-checkpoint exclude each other")
     if args.eval_checkpoint is not None and args.eval_episodes <= 0:
         fail("--eval-checkpoint needs --eval-episodes >= 1")
+    if args.env_kwargs and args.vectorization == "native":
+        fail("--env-kwargs are the env's, not its batched implementation's: use --vectorization sync or async")
+    if "render_mode" in args.env_kwargs:
+        fail("--env-kwargs render_mode is this script's to set (--capture-video records the evaluation)")
     if args.device in available and not available[args.device]():
         fail(f"--device {args.device} was asked for but {args.device.upper()} is not available; use --device cpu")
 
 
-def check_env(env_id: str, capture_video: bool = False) -> None:
+def check_env(env_id: str, env_kwargs: dict, capture_video: bool = False) -> None:
     """Fail now, in a line, on an unknown id, spaces this script cannot handle, or a video it could not record."""
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see gymnasium.pprint_registry()"
         fail(f"--env {env_id!r} is not a registered Gymnasium environment{hint}")
     try:
-        env = gym.make(env_id)
-    except Exception as e:  # a missing extra (its message names it), or a third-party env failing in any way
-        fail(f"--env {env_id} could not be created: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        env = gym.make(env_id, **env_kwargs)
+    except Exception as e:  # a missing extra (its message names it), an unknown kwarg, a third-party env failing
+        made = f"--env {env_id} with --env-kwargs {env_kwargs}" if env_kwargs else f"--env {env_id}"
+        fail(f"{made} could not be created: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
     action_space, observation_space = env.action_space, env.observation_space
     env.close()
     if capture_video:
         try:
             import moviepy  # noqa: F401  (RecordVideo's encoder)
 
-            env = gym.make(env_id, render_mode="rgb_array")
+            env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
             env.reset(seed=0)
             env.render()
             env.close()
@@ -918,7 +933,7 @@ class RunOutput:
 def evaluate_now(agent, args: Args, out: RunOutput, device, obs_rms, state: LoopState) -> None:
     """--eval-every: the deterministic policy's mean return on the final evaluation's episodes,
     logged and kept in `state.eval_return`, which --save-best reads."""
-    returns = evaluate(agent, args.env, args.eval_episodes, out.eval_seed, device, None, obs_rms)
+    returns = evaluate(agent, args.env, args.env_kwargs, args.eval_episodes, out.eval_seed, device, None, obs_rms)
     state.eval_return = float(returns.mean())
     out.log_scalar("eval/mean_return", state.eval_return, state.global_step)
 
@@ -953,7 +968,7 @@ def finish(args: Args, out: RunOutput, state: LoopState, interrupted: list[str],
     }
     if args.eval_episodes > 0 and not interrupted:
         videos = os.path.join(out.run_dir, "videos") if args.capture_video else None
-        returns = evaluate(agent, args.env, args.eval_episodes, out.eval_seed, device, videos, obs_rms)
+        returns = evaluate(agent, args.env, args.env_kwargs, args.eval_episodes, out.eval_seed, device, videos, obs_rms)
         out.writer.add_scalar("eval/mean_return", returns.mean(), state.global_step)
         print(f"eval: {len(returns)} episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
         result["eval_returns"] = returns
@@ -1090,9 +1105,11 @@ def load_checkpoint(path: str, flag: str) -> tuple[dict, Args]:
     return state, Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()})  # lists: tuples
 
 
-def evaluate(agent, env_id: str, episodes: int, seed: int, device, video_dir: str | None, obs_rms) -> np.ndarray:
+def evaluate(
+    agent, env_id: str, env_kwargs: dict, episodes: int, seed: int, device, video_dir: str | None, obs_rms
+) -> np.ndarray:
     """Play deterministic-policy episodes in a fresh env; return their raw returns. `obs_rms` is only read."""
-    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None, **env_kwargs)
     if video_dir:
         env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda _: True, disable_logger=True)
     returns = []
@@ -1116,16 +1133,18 @@ def main() -> None:
     check_args(args)
     if args.eval_checkpoint is not None:  # rebuild the agent from the checkpoint's own args, play, report
         state, saved = load_checkpoint(args.eval_checkpoint, "--eval-checkpoint")
-        check_env(saved.env, args.capture_video)
+        check_env(saved.env, saved.env_kwargs, args.capture_video)
         seed_everything(args.seed, False, args.threads)
-        env = gym.make(saved.env)
+        env = gym.make(saved.env, **saved.env_kwargs)
         agent = Agent(env.observation_space.shape[0], int(env.action_space.n), saved.hidden_sizes, saved.activation)
         env.close()
         agent.load_state_dict(state["agent"])
         obs_rms = None if state["obs_rms"] is None else load_rms(RunningMeanStd(), state["obs_rms"])
         run_dir = os.path.dirname(os.path.abspath(args.eval_checkpoint))  # a video folder per evaluation, beside it
         video_dir = os.path.join(run_dir, "videos", f"eval_{int(time.time())}") if args.capture_video else None
-        returns = evaluate(agent, saved.env, args.eval_episodes, args.seed, torch.device("cpu"), video_dir, obs_rms)
+        returns = evaluate(
+            agent, saved.env, saved.env_kwargs, args.eval_episodes, args.seed, torch.device("cpu"), video_dir, obs_rms
+        )
         print(f"{saved.env}: {len(returns)} episodes, return {returns.mean():.2f} +- {returns.std():.2f}")
     elif args.resume is not None:
         state, saved = load_checkpoint(args.resume, "--resume")
@@ -1139,10 +1158,10 @@ def main() -> None:
                 f"--resume {args.resume!r} holds the optimizer state of an older version of this script "
                 "(its own Adam); it can still be evaluated with --eval-checkpoint"
             )
-        check_env(saved.env, saved.capture_video)
+        check_env(saved.env, saved.env_kwargs, saved.capture_video)
         train(saved, resume=(args.resume, state))
     else:
-        check_env(args.env, args.capture_video)
+        check_env(args.env, args.env_kwargs, args.capture_video)
         train(args)
 
 

@@ -1,18 +1,16 @@
 """Train ppo_continuous.py on an env variant the command line cannot name, for one-change-at-a-time probes.
 
 Usage:
-    python benchmark/probe_env.py Ant-v5-nocfrc -- --total-timesteps 1000000 --seed 1
     python benchmark/probe_env.py Ant-v5 -- --total-timesteps 1000000 --seed 1 --probe-obs-clip 5
     python benchmark/probe_env.py --table   # results.md from the runs' CSVs in the results folder below
 
-The first argument is an env id, plain or one of the variants below; after `--` come ppo_continuous.py's own
-flags, and `--probe-obs-clip C`, which clips normalized observations to +-C instead of the script's 10, and
-`--probe-std-floor F`, which divides each observation feature by max(its running std, F), not by its std, and
-`--probe-layernorm`, which puts a LayerNorm after each hidden layer's Linear, before its activation.
-    Ant-v5-nocfrc, Humanoid-v5-nocfrc   the v5 env without the contact forces in its observation
-                                        (`include_cfrc_ext_in_observation=False`, as v4 had it)
+The first argument is an env id; after `--` come ppo_continuous.py's own flags, and `--probe-obs-clip C`, which
+clips normalized observations to +-C instead of the script's 10, and `--probe-std-floor F`, which divides each
+observation feature by max(its running std, F), not by its std, and `--probe-layernorm`, which puts a LayerNorm
+after each hidden layer's Linear, before its activation. The changes the script's flags make need no probe.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
-episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table.
+episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table. The env
+Ant-v5-nocfrc in a file's name stands for Ant-v5 with NO_CONTACT_FORCES, the flag that leaves them out.
 """
 
 import csv
@@ -20,7 +18,6 @@ import glob
 import os
 import sys
 
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -46,23 +43,23 @@ CHANGES = {
     "nonormobs-logstd-1": ("`--no-norm-obs --init-log-std -1` (two changes)", "--no-norm-obs --init-log-std -1"),
     "logstd-1-ent0.01": ("`--init-log-std -1 --ent-coef 0.01` (two changes)", "--init-log-std -1 --ent-coef 0.01"),
 }
-VARIANTS = {
-    "Ant-v5-nocfrc": "gymnasium.envs.mujoco.ant_v5:AntEnv",
-    "Humanoid-v5-nocfrc": "gymnasium.envs.mujoco.humanoid_v5:HumanoidEnv",
-}
+# The contact forces out of the observation, as v4 had them (runs made before the flag registered this env
+# variant under the name <env>-nocfrc; the episodes are the same, byte for byte).
+NO_CONTACT_FORCES = "--env-kwargs include_cfrc_ext_in_observation False"
 
 
 def describe(env: str, exp_name: str) -> tuple[str, str]:
     """The change a run <env>__<exp-name> makes from the defaults, and the command that makes it."""
     change, flags = CHANGES[exp_name]
     change = change or f"`{flags}`"
-    if env in VARIANTS:
+    if env.endswith("-nocfrc"):
         change = (
             "contact forces left out of the observation (v4's)"
             if not flags
             else f"contact forces left out, and {change}"
         )
-    command = PROBE if env in VARIANTS or "--probe-" in flags else RUN
+        flags = f"{NO_CONTACT_FORCES} {flags}".strip()
+    command = PROBE if "--probe-" in flags else RUN
     return change, command + (f" {flags}" if flags else "")
 
 
@@ -85,7 +82,7 @@ def write_table() -> None:
         length = sum(int(e["length"]) for e in episodes[-100:]) / len(episodes[-100:])
         at_half, at_end = last_100(episodes, 500_000), last_100(episodes, 1_000_000)
         shown = env.replace("-nocfrc", "")
-        rows.append((shown, change, seed, at_half, at_end, f"{length:,.0f}", command.format(env=env, seed=seed)))
+        rows.append((shown, change, seed, at_half, at_end, f"{length:,.0f}", command.format(env=shown, seed=seed)))
     rows.sort(key=lambda r: (r[0], r[1] != "none (the defaults)", r[1], r[2]))
     lines = [
         "# Ant-v5 and Humanoid-v5 probes: one change from the continuous defaults at a time (and its side effects)",
@@ -135,9 +132,6 @@ def main() -> None:
             return torch.nn.Sequential(*layers)
 
         ppo_continuous.mlp = mlp_with_layernorm
-    if env_id in VARIANTS:
-        kwargs = {"include_cfrc_ext_in_observation": False}
-        gym.register(env_id, entry_point=VARIANTS[env_id], kwargs=kwargs, max_episode_steps=1000)
     sys.argv = ["ppo_continuous.py", "--env", env_id, *flags]
     ppo_continuous.main()
 

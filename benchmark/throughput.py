@@ -83,7 +83,7 @@ def floors(mod, args, repeats: int) -> dict:
 
     torch.set_num_threads(args.threads)
     device = torch.device("cpu")
-    envs = mod.make_envs(args.env, args.num_envs, args.vectorization)
+    envs = mod.make_envs(args.env, args.env_kwargs, args.num_envs, args.vectorization)
     batch = args.num_envs * args.num_steps
     actions = [envs.action_space.sample() for _ in range(args.num_steps)]
     envs.reset(seed=args.seed)

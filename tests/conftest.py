@@ -86,7 +86,7 @@ gym.register("NaNRewardCont-v0", entry_point=NaNRewardEnv, kwargs={"length": 50,
 
 
 def make_envs(mod, args):
-    return mod.make_envs(args.env, args.num_envs, args.vectorization)
+    return mod.make_envs(args.env, args.env_kwargs, args.num_envs, args.vectorization)
 
 
 def make_agent(mod, envs, args):

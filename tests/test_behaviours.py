@@ -295,7 +295,7 @@ def test_eval_checkpoint_uses_the_saved_observation_statistics(kind, tmp_path):
     assert np.array_equal(saved.mean, result["obs_rms"].mean) and saved.count > 1000
 
     def line(obs_rms) -> str:
-        returns = mod.evaluate(result["agent"], env, 4, 1, torch.device("cpu"), None, obs_rms)  # seed 1: --seed's
+        returns = mod.evaluate(result["agent"], env, {}, 4, 1, torch.device("cpu"), None, obs_rms)  # seed 1: --seed's
         return f"{env}: 4 episodes, return {returns.mean():.2f} +- {returns.std():.2f}"
 
     expected = line(saved)
@@ -324,7 +324,7 @@ def test_reward_scaler_statistics_leave_reset_rows_out():
 
     # A rollout on StepIndexCont-v0 (reward 1, episodes of 5 steps, observation = step index i, so the return
     # after the step is 1 + gamma + ... + gamma^i): the statistics hold exactly the valid rows' returns.
-    envs = mod.make_envs("StepIndexCont-v0", 3, "sync")
+    envs = mod.make_envs("StepIndexCont-v0", {}, 3, "sync")
     agent = mod.Agent(1, 1, (8,), "tanh", 0.0)
     scaler = mod.RewardScaler(num_envs=3, gamma=gamma)
     obs, _ = envs.reset(seed=0)

@@ -8,6 +8,7 @@ import json
 import os
 import re
 
+import gymnasium
 import numpy as np
 import pytest
 import torch
@@ -142,6 +143,12 @@ BAD_INPUTS = [
     ("continuous", ["--eval-every", "-1"], "--eval-every must be >= 0"),
     ("discrete", ["--eval-every", "5", "--eval-episodes", "0"], "--eval-every needs --eval-episodes >= 1"),
     *([("continuous", ["--device", "mps"], "MPS is not available")] if not torch.backends.mps.is_available() else []),
+    (
+        "discrete",
+        ["--env-kwargs", "sutton_barto_reward", "True", "--vectorization", "native"],
+        "--env-kwargs are the env's, not",
+    ),
+    ("continuous", ["--env-kwargs", "render_mode", "human"], "--env-kwargs render_mode is this script's to set"),
 ]
 
 
@@ -155,6 +162,8 @@ BAD_ENVS = [
     ("continuous", ["--env", "MultiDiscreteActions-v0"], "this script needs a flat Box"),
     ("continuous", ["--env", "MatrixActions-v0"], "this script needs a flat Box"),
     ("discrete", ["--env", "MatrixActions-v0"], "ppo_continuous.py"),
+    ("discrete", ["--env-kwargs", "bogus", "1"], "with --env-kwargs {'bogus': 1} could not be created: TypeError"),
+    ("continuous", ["--env", "Ant-v5", "--env-kwargs", "bogus", "1"], "unexpected keyword argument 'bogus'"),
 ]
 # Run as a user runs them, in a process of their own; the rest through main() in this process (the same code
 # path from the command line on, without a second's import of torch per case).
@@ -212,7 +221,7 @@ def test_every_check_args_message_has_a_bad_input_case(capsys):
     import tyro
 
     messages = check_args_messages(FILES["discrete"])
-    assert messages == check_args_messages(FILES["continuous"]) and len(messages) == 21
+    assert messages == check_args_messages(FILES["continuous"]) and len(messages) == 23
     covered = set()
     for kind, flags, _ in BAD_INPUTS:
         try:
@@ -350,7 +359,7 @@ obs = torch.tensor({obs!r})
 if state.get("obs_rms") is not None:
     rms = m.load_rms(m.RunningMeanStd(), state["obs_rms"])
     before = (rms.mean.tolist(), rms.var.tolist(), rms.count)
-    m.evaluate(agent, args.env, 2, 0, torch.device("cpu"), None, rms)
+    m.evaluate(agent, args.env, args.env_kwargs, 2, 0, torch.device("cpu"), None, rms)
     assert before == (rms.mean.tolist(), rms.var.tolist(), rms.count), "evaluation changed the statistics"
     obs = torch.tensor(rms.normalize(obs.numpy()), dtype=torch.float32)
     print(json.dumps({{"rms": before}}))
@@ -387,6 +396,46 @@ def test_checkpoint_round_trip_in_fresh_process(kind, tmp_path):
     out = run_script(FILES[kind], "--eval-checkpoint", path, "--eval-episodes", "2")
     assert out.returncode == 0, out.stderr
     assert "2 episodes, return" in out.stdout
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_env_kwargs_reach_training_evaluation_and_the_checkpoint(kind, tmp_path, monkeypatch, capsys):
+    """`--env-kwargs peak 2` on Peak-v0, whose n-th episode returns n up to its peak and falls after it (plus at
+    most 0.4 of action bonus): the training episodes, the final evaluation's fresh env and --eval-checkpoint's
+    all turn down after episode 2, where the default peak of 30 would have them rise."""
+    env = "Peak-v0" if kind == "discrete" else "PeakCont-v0"
+    small = ["--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--hidden-sizes", "8", "8"]
+    flags = [*small, "--total-timesteps", "128", "--eval-episodes", "4", "--save-model", "--log-dir", str(tmp_path)]
+    code, out, err = run_main(SCRIPTS[kind], monkeypatch, capsys, "--env", env, "--env-kwargs", "peak", "2", *flags)
+    assert code == 0, err
+    (run_dir,) = glob.glob(os.path.join(tmp_path, f"{env}__*"))
+    returns = [float(row["return"]) for row in csv.DictReader(open(os.path.join(run_dir, "episodes.csv")))]
+    # each env: 13 episodes (4 steps, then an autoreset step) returning about 1, 2, 1, 0, ..., -9
+    assert len(returns) == 26 and max(returns) <= 2.4 and min(returns) <= -9 + 0.4
+    # four fresh episodes return about 1, 2, 1, 0: a mean in [0.6, 1.4], where a peak of 30 gives [2.1, 2.9]
+    eval_mean = float(re.search(r"eval: 4 episodes, return (\S+)", out).group(1))
+    assert 0.6 <= eval_mean <= 1.4, out
+    checkpoint = os.path.join(run_dir, "agent.pt")
+    code, out, err = run_main(
+        SCRIPTS[kind], monkeypatch, capsys, "--eval-checkpoint", checkpoint, "--eval-episodes", "4"
+    )
+    assert code == 0, err
+    assert 0.6 <= float(re.search(r"return (\S+)", out).group(1)) <= 1.4, out
+
+
+def test_env_kwargs_go_to_each_env_not_to_a_batched_implementation():
+    """CartPole's native batched env does not take the env's kwargs: with any, `auto` steps the envs one by one,
+    each made with them (Sutton and Barto's reward: 0 a step until the pole falls)."""
+    mod = SCRIPTS["discrete"]
+    native = mod.make_envs("CartPole-v1", {}, 2)
+    kwargs = {"sutton_barto_reward": True}
+    envs = mod.make_envs("CartPole-v1", kwargs, 2)
+    assert not isinstance(native, type(envs)) and isinstance(envs, gymnasium.vector.SyncVectorEnv)
+    envs.reset(seed=0)
+    _, rewards, terminated, _, _ = envs.step(np.zeros(2, dtype=np.int64))
+    assert rewards.tolist() == [0.0, 0.0] and not terminated.any()
+    native.close()
+    envs.close()
 
 
 @pytest.mark.parametrize("flag", ["--eval-checkpoint", "--resume"])
@@ -557,8 +606,11 @@ def test_box2d_extra_runs_lunarlander(kind, env, tmp_path):
 
 def readme_default(cell: str):
     """A flags-table cell of README.md as the value it claims: on/off, a number (100,000; 2.5e-3), a tuple of
-    widths ("64 64"), a name ("auto (cpu)": auto), or None for "off" on a flag that takes a value."""
+    widths ("64 64"), a name ("auto (cpu)": auto), "off" (None) on a flag that takes a value, "none" (no
+    --env-kwargs)."""
     cell = re.sub(r" \(.*\)$", "", cell.strip())
+    if cell == "none":
+        return {}
     if cell in ("on", "off"):
         return cell == "on"
     if re.fullmatch(r"\d+( \d+)+", cell):

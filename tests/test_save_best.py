@@ -165,7 +165,9 @@ def test_eval_checkpoint_plays_the_best_checkpoint_with_its_own_statistics(kind,
     agent = mod.Agent(env.observation_space.shape[0], action_size, hidden, activation)
     agent.load_state_dict(best["agent"])
     obs_rms = mod.load_rms(mod.RunningMeanStd(), best["obs_rms"])
-    returns = mod.evaluate(agent, best["args"]["env"], 3, 1, torch.device("cpu"), None, obs_rms)
+    returns = mod.evaluate(
+        agent, best["args"]["env"], best["args"]["env_kwargs"], 3, 1, torch.device("cpu"), None, obs_rms
+    )
     assert f"3 episodes, return {returns.mean():.2f} +- {returns.std():.2f}" in played
 
 
