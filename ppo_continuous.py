@@ -46,7 +46,7 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Literal, TypedDict
+from typing import Annotated, Literal, TypedDict
 
 import gymnasium as gym
 import numpy as np
@@ -63,7 +63,10 @@ SCRIPT = "ppo_continuous.py"
 class Args:
     env: str = "Pendulum-v1"
     """Gymnasium environment id, with a Box action space and a flat Box observation space."""
-    env_kwargs: dict[str, bool | int | float | str] = field(default_factory=dict)
+    env_kwargs: Annotated[
+        dict[str, bool | int | float | str],
+        tyro.conf.arg(metavar="KEY VALUE ..."),
+    ] = field(default_factory=dict)
     """Keyword arguments for the env, as KEY VALUE pairs: `--env-kwargs
     include_cfrc_ext_in_observation False` leaves the contact forces out of Ant-v5's observation."""
     seed: int = 1
