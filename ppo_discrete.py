@@ -64,8 +64,8 @@ class Args:
         dict[str, bool | int | float | str],
         tyro.conf.arg(metavar="KEY VALUE ..."),
     ] = field(default_factory=dict)
-    """Keyword arguments for the env, as KEY VALUE pairs: `--env-kwargs
-    include_cfrc_ext_in_observation False` leaves the contact forces out of Ant-v5's observation."""
+    """Keyword arguments for `gym.make`, as KEY VALUE pairs: `--env-kwargs max_episode_steps 200`
+    cuts episodes at 200 steps."""
     seed: int = 1
     """Seed for the envs, torch, numpy and Python's `random`: same seed, same run (on CPU)."""
     total_timesteps: int = 100_000
