@@ -83,7 +83,7 @@ def write_table() -> None:
         at_half, at_end = last_100(episodes, 500_000), last_100(episodes, 1_000_000)
         shown = env.replace("-nocfrc", "")
         rows.append((shown, change, seed, at_half, at_end, f"{length:,.0f}", command.format(env=shown, seed=seed)))
-    rows.sort(key=lambda r: (r[0], r[1] != "none (the defaults)", r[1], r[2]))
+    rows.sort(key=lambda r: (r[0], r[1] != "none (the defaults)", r[1], int(r[2])))
     lines = [
         "# Ant-v5 and Humanoid-v5 probes: one change from the continuous defaults at a time (and its side effects)",
         "",
