@@ -163,7 +163,7 @@ BAD_ENVS = [
     ("continuous", ["--env", "MatrixActions-v0"], "this script needs a flat Box"),
     ("discrete", ["--env", "MatrixActions-v0"], "ppo_continuous.py"),
     ("discrete", ["--env-kwargs", "bogus", "1"], "with --env-kwargs {'bogus': 1} could not be created: TypeError"),
-    ("continuous", ["--env", "Ant-v5", "--env-kwargs", "bogus", "1"], "unexpected keyword argument 'bogus'"),
+    ("continuous", ["--env-kwargs", "bogus", "1"], "unexpected keyword argument 'bogus'"),
 ]
 # Run as a user runs them, in a process of their own; the rest through main() in this process (the same code
 # path from the command line on, without a second's import of torch per case).
