@@ -5,7 +5,8 @@ Usage:
                                                              #   Pendulum, LunarLanderContinuous
     python benchmark/run.py --suite beyond --workers 1       # both scripts, new and old defaults, on unnamed envs
     python benchmark/run.py --suite report --seeds 5         # the report's configurations on our flags
-    python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, 1M steps (long)
+    python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, Ant (twice), Humanoid:
+                                                             #   1M steps each (long)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
     python benchmark/run.py --grid                           # README's picture: the defaults' curves, every env
     python benchmark/run.py --suite tiny --results /tmp/bench  # seconds: what tests/test_benchmark.py runs
@@ -315,7 +316,8 @@ def plot_defaults_grid(results: str) -> str:
     for suite_name in GRID_SUITES:
         out_dir = os.path.join(results, suite_name)
         for name, s in aggregate(suite(suite_name, None), out_dir).items():
-            panels.append((s, held_curves(name, s["seeds"], out_dir)))
+            if "--env-kwargs" not in s["flags"]:  # the picture shows the envs as Gymnasium defines them
+                panels.append((s, held_curves(name, s["seeds"], out_dir)))
     if not panels:
         raise SystemExit(f"run.py: no finished runs of the {' or '.join(GRID_SUITES)} suites under {results}")
     cols = min(len(panels), 4 if len(panels) <= 8 else 5)

@@ -134,20 +134,22 @@ MUJOCO = (
 )
 
 
+# Ant-v5 with the contact forces out of its observation, as Ant-v4 had it: what the defaults lack there
+# (results/mujoco-v5-probes/NOTES.md).
+NO_CONTACT_FORCES = ["--env-kwargs", "include_cfrc_ext_in_observation", "False"]
+
+
 def mujoco_suite(seeds: int | None) -> list[Experiment]:
-    """The MuJoCo envs of MUJOCO at 1M steps with default flags (the MuJoCo preset became the defaults)."""
-    return [
-        Experiment(
-            env.split("-")[0].lower(),
-            "ppo_continuous.py",
-            env,
-            ["--total-timesteps", "1000000"],
-            seeds or 3,
-            target,
-            first_seed=first_seed,
-        )
-        for env, target, first_seed in MUJOCO
+    """The MuJoCo envs of MUJOCO at 1M steps with default flags (the MuJoCo preset became the defaults), and
+    Ant-v5 again with NO_CONTACT_FORCES."""
+    budget = ["--total-timesteps", "1000000"]
+    exps = [
+        Experiment(env.split("-")[0].lower(), "ppo_continuous.py", env, budget, seeds or 3, target, first_seed=first)
+        for env, target, first in MUJOCO
     ]
+    flags = [*budget, *NO_CONTACT_FORCES]
+    exps.append(Experiment("ant_nocfrc", "ppo_continuous.py", "Ant-v5", flags, seeds or 3, 2000.0, first_seed=101))
+    return exps
 
 
 # ppo_continuous.py's defaults until the MuJoCo preset replaced them (issue 17), spelled out so that the two sets

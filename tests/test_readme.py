@@ -1,8 +1,9 @@
 """README.md as a front door: its results table is what the committed suites measured, its picture is the one
 `benchmark/run.py --grid` draws, its links and pitfall citations resolve, and it stays short.
 
-The results table's rows are matched by env id to the experiments of run.py's GRID_SUITES (`defaults`,
-`mujoco`): a suite that gains an env needs a row, and a rerun that moves a figure needs the README to follow."""
+The results table's rows are matched by env id (and `--env-kwargs`, where given) to the experiments of run.py's
+GRID_SUITES (`defaults`, `mujoco`): a suite that gains an env needs a row, and a rerun that moves a figure needs
+the README to follow."""
 
 import glob
 import importlib.util
@@ -47,13 +48,19 @@ def results_table(readme: str) -> list[list[str]]:
     return [[c.strip() for c in row.strip().strip("|").split("|")] for row in table.strip().splitlines()[2:]]
 
 
+def row_label(exp: dict) -> str:
+    """The env cell of an experiment's row: its env id, and its `--env-kwargs` where it has any."""
+    kwargs = re.search(r"--env-kwargs ((?:(?!--)\S+ ?)+)", exp["flags"])
+    return exp["env"] + (f" `--env-kwargs {kwargs.group(1).strip()}`" if kwargs else "")
+
+
 def committed_experiments(results: str) -> dict[str, dict]:
-    """Env id -> its experiment's entry in `<suite>/results.json`, for every suite the README's table covers."""
+    """Row label -> its experiment's entry in `<suite>/results.json`, for every suite the README's table covers."""
     found = {}
     for suite_name in bench.GRID_SUITES:
         with open(os.path.join(results, suite_name, "results.json")) as f:
             for exp in json.load(f).values():
-                found.setdefault(exp["env"], exp)
+                found.setdefault(row_label(exp), exp)
     return found
 
 
