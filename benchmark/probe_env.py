@@ -1,4 +1,4 @@
-"""Train ppo_continuous.py on an env variant the command line cannot name, for one-change-at-a-time probes.
+"""Train ppo_continuous.py with a change its flags cannot make, for one-change-at-a-time probes; tabulate them.
 
 Usage:
     python benchmark/probe_env.py Ant-v5 -- --total-timesteps 1000000 --seed 1 --probe-obs-clip 5
