@@ -303,21 +303,28 @@ GRID_SUITES = ("defaults", "mujoco")
 GRID_FILE = "defaults-curves.png"
 
 
+def grid_panels(results: str) -> list[tuple[dict, list]]:
+    """(summary, held curves) of each experiment of GRID_SUITES with finished runs, but those with `--env-kwargs`:
+    the picture shows the envs as Gymnasium defines them."""
+    panels = []
+    for suite_name in GRID_SUITES:
+        out_dir = os.path.join(results, suite_name)
+        for name, s in aggregate(suite(suite_name, None), out_dir).items():
+            if "--env-kwargs" not in s["flags"]:
+                panels.append((s, held_curves(name, s["seeds"], out_dir)))
+    return panels
+
+
 def plot_defaults_grid(results: str) -> str:
-    """One small panel per env of GRID_SUITES, from the runs' saved CSVs: R20 against env steps, mean and a band
-    of one std over seeds, the suite's target dashed. Written to `results/GRID_FILE`; returns its path."""
+    """One small panel per experiment of `grid_panels`, from the runs' saved CSVs: R20 against env steps, mean and
+    a band of one std over seeds, the suite's target dashed. Written to `results/GRID_FILE`; returns its path."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import EngFormatter
 
-    panels = []
-    for suite_name in GRID_SUITES:
-        out_dir = os.path.join(results, suite_name)
-        for name, s in aggregate(suite(suite_name, None), out_dir).items():
-            if "--env-kwargs" not in s["flags"]:  # the picture shows the envs as Gymnasium defines them
-                panels.append((s, held_curves(name, s["seeds"], out_dir)))
+    panels = grid_panels(results)
     if not panels:
         raise SystemExit(f"run.py: no finished runs of the {' or '.join(GRID_SUITES)} suites under {results}")
     cols = min(len(panels), 4 if len(panels) <= 8 else 5)

@@ -144,11 +144,14 @@ def write_run(out_dir: str, name: str, seed: int, returns: list[float]) -> None:
 
 
 def test_grid_is_drawn_from_the_saved_csvs(tmp_path):
-    """`run.py --grid`'s function on hand-made CSVs: one panel per env with runs, written to results/GRID_FILE."""
+    """`run.py --grid`'s function on hand-made CSVs: one panel per env with runs (none for a run with
+    `--env-kwargs`), written to results/GRID_FILE."""
     require_module("matplotlib")
     for seed in (11, 12):
         write_run(str(tmp_path / "defaults"), "cartpole", seed, [10.0 * seed + i for i in range(30)])
     write_run(str(tmp_path / "mujoco"), "hopper", 1, [float(i) for i in range(25)])
+    write_run(str(tmp_path / "mujoco"), "ant_nocfrc", 101, [float(i) for i in range(25)])  # has --env-kwargs
+    assert [s["env"] for s, _ in bench.grid_panels(str(tmp_path))] == ["CartPole-v1", "Hopper-v5"]
     path = bench.plot_defaults_grid(str(tmp_path))
     assert path == str(tmp_path / bench.GRID_FILE) and os.path.getsize(path) > 1000
 
