@@ -1,11 +1,16 @@
 """The math: GAE against a slow reference, time-limit bootstrapping, autoreset rows, the first-minibatch ratio."""
 
+import dataclasses
+import math
+import os
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from conftest import SCRIPTS, make_agent, make_envs, small_args, spy
+from conftest import SCRIPTS, interrupt_at, make_agent, make_envs, small_args, spy
 
 
 def slow_gae(rewards, values, next_values, terminations, truncations, gamma, lam):
@@ -559,3 +564,129 @@ def test_resume_takes_a_newer_best_record_from_agent_best_pt(mod, tmp_path, best
     )
     envs.close()
     assert (state.best_return, state.best_step) == (expected or own)
+
+
+def minibatch_orders(mod, monkeypatch, generator, seed: int = 0, rows: int = 60, epochs: int = 3) -> list[list[int]]:
+    """The rows each epoch of the script's ppo_update visits, in the order it visits them, on a batch whose first
+    observation feature is the row's index; the global torch RNG is seeded with `seed` first (the shuffle must
+    not read it). 4 minibatches of 15 rows an epoch."""
+    torch.manual_seed(0)
+    agent, batch = crafted_batch_for_order(mod, rows)
+    seen = []
+    real = agent.evaluate_actions
+
+    def evaluate_actions(obs, action):
+        seen.extend(obs[:, 0].round().long().tolist())
+        return real(obs, action)
+
+    monkeypatch.setattr(agent, "evaluate_actions", evaluate_actions)
+    optimizer = torch.optim.Adam(agent.parameters(), 1e-3, eps=1e-5)
+    args = mod.Args(update_epochs=epochs, num_minibatches=4, target_kl=None)
+    torch.manual_seed(seed)
+    mod.ppo_update(agent, optimizer, batch, generator, args, 0.0)
+    return [seen[i * rows : (i + 1) * rows] for i in range(epochs)]
+
+
+def crafted_batch_for_order(mod, rows: int):
+    """An agent of 2 inputs and a batch of `rows` rows whose observation is (row index, noise)."""
+    if mod is SCRIPTS["continuous"]:
+        agent = mod.Agent(2, 1, (8,), "tanh", -0.5)
+        actions = torch.randn(rows, 1)
+    else:
+        agent = mod.Agent(2, 2, (8,), "tanh")
+        actions = torch.randint(0, 2, (rows,))
+    obs = torch.stack([torch.arange(rows, dtype=torch.float32), torch.randn(rows)], dim=1)
+    with torch.no_grad():
+        logprobs, _, values = agent.evaluate_actions(obs, actions)
+    batch = {
+        "obs": obs,
+        "actions": actions,
+        "logprobs": logprobs,
+        "values": values,
+        "advantages": torch.randn(rows),
+        "returns": torch.randn(rows),
+    }
+    return agent, batch
+
+
+def test_each_epoch_visits_every_row_once_in_an_order_of_the_seeded_generator(mod, monkeypatch):
+    """The minibatch shuffle: each epoch of ppo_update visits every row of the batch exactly once, in an order
+    that is not the stored one (runs of consecutive, correlated steps) and changes from epoch to epoch. The order
+    comes from the generator it is given, not the global torch RNG: the same generator seed gives the same orders
+    whatever torch.manual_seed says, another seed other orders."""
+    rows = 60
+    orders = minibatch_orders(mod, monkeypatch, torch.Generator().manual_seed(7), seed=0, rows=rows)
+    for order in orders:
+        assert sorted(order) == list(range(rows))  # every row once
+        assert order != list(range(rows))  # not the stored order
+        # not the stored order cut at another place, nor reversed: most neighbours are not neighbours in the batch
+        adjacent = sum(abs(a - b) == 1 for a, b in zip(order, order[1:], strict=False))
+        assert adjacent < rows // 4
+    assert orders[0] != orders[1] != orders[2] != orders[0]
+    assert orders == minibatch_orders(mod, monkeypatch, torch.Generator().manual_seed(7), seed=123, rows=rows)
+    assert orders != minibatch_orders(mod, monkeypatch, torch.Generator().manual_seed(8), seed=0, rows=rows)
+
+
+def test_train_shuffles_with_a_generator_seeded_by_seed_and_resumed_with_the_run(mod, monkeypatch, tmp_path):
+    """The generator train hands ppo_update starts from --seed (the rollout does not draw from it), moves on from
+    one update to the next, and a run stopped by SIGINT and resumed from its checkpoint hands later updates the
+    generator in the very state the uninterrupted run had: the same shuffles."""
+    states = []
+    spy(monkeypatch, mod, "ppo_update", lambda args, kwargs: states.append(args[3].get_state()))
+    env = "Pendulum-v1" if mod is SCRIPTS["continuous"] else "CartPole-v1"
+    args = small_args(mod, env=env, seed=5, total_timesteps=6 * 64, log_dir=str(tmp_path / "full"))
+    mod.train(args)
+    assert len(states) == 6
+    assert torch.equal(states[0], torch.Generator().manual_seed(5).get_state())
+    assert all(not torch.equal(a, b) for a, b in zip(states, states[1:], strict=False))
+    full = list(states)
+    states.clear()
+    interrupt_at(monkeypatch, mod, 3)
+    result = mod.train(dataclasses.replace(args, log_dir=str(tmp_path / "cut")))
+    assert result["global_step"] == 3 * 64
+    contents, saved = mod.load_checkpoint(os.path.join(result["run_dir"], "agent.pt"), "--resume")
+    states.clear()
+    mod.train(saved, resume=(os.path.join(result["run_dir"], "agent.pt"), contents))
+    assert len(states) == 3
+    assert all(torch.equal(a, b) for a, b in zip(states, full[3:], strict=True))
+
+
+@pytest.mark.parametrize("init_log_std", [-1.6, -0.9])
+def test_initial_std_is_exp_init_log_std_in_half_ranges_of_the_bounds(monkeypatch, tmp_path, init_log_std):
+    """--init-log-std: the Agent train builds starts with std exp(init_log_std) in every action dimension, in
+    units of half the action range, as the flag's help says: on Recording-v0 (bounds [0, 4] x [-5, 5], half
+    ranges 2 and 5), the actions the env receives in the first rollout spread by exp(init_log_std) x 2 and x 5
+    around the midpoints. A checkpoint restores the std the run ended with, in --eval-checkpoint too."""
+    mod = SCRIPTS["continuous"]
+    agents, made = [], spy(monkeypatch, mod, "make_envs")
+    spy(monkeypatch, mod, "collect_rollout", lambda args, kwargs: agents.append(args[1]))
+    args = small_args(
+        mod,
+        env="Recording-v0",
+        num_envs=4,
+        num_steps=256,
+        total_timesteps=1024,
+        init_log_std=init_log_std,
+        norm_obs=False,
+        save_model=True,
+        log_dir=str(tmp_path),
+    )
+    result = mod.train(args)
+    assert agents[0] is result["agent"]
+    envs = made[0].result
+    received = np.concatenate([np.array(env.unwrapped.received[:256]) for env in envs.envs])  # the first rollout
+    std = math.exp(init_log_std)  # at most 0.41 of a half range: under 2% of the actions reach a bound
+    np.testing.assert_allclose(received.std(0), [2 * std, 5 * std], rtol=0.1)
+    np.testing.assert_allclose(received.mean(0), [2.0, 0.0], atol=0.5 * std)
+    trained = result["agent"].actor_logstd.detach()
+    assert trained.sub(init_log_std).abs().max() < 0.1  # it moved a little in 4 updates, from the flag's value
+    played = []
+
+    def evaluate(agent, *rest):
+        played.append(agent)
+        return np.zeros(1)
+
+    monkeypatch.setattr(mod, "evaluate", evaluate)
+    monkeypatch.setattr(sys, "argv", ["ppo_continuous.py", "--eval-checkpoint", f"{result['run_dir']}/agent.pt"])
+    mod.main()
+    assert torch.equal(played[0].actor_logstd.detach(), trained)
