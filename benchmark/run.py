@@ -7,13 +7,16 @@ Usage:
     python benchmark/run.py --suite report --seeds 5         # the report's configurations on our flags
     python benchmark/run.py --suite mujoco --workers 1       # HalfCheetah, Hopper, Walker2d, Ant (twice), Humanoid:
                                                              #   1M steps each (long)
+    python benchmark/run.py --suite peers --workers 2        # SB3 + rl-zoo3's hyperparameters on the envs, budgets
+                                                             #   and seeds of defaults and mujoco (sb3_zoo.py)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
     python benchmark/run.py --grid                           # README's picture: the defaults' curves, every env
     python benchmark/run.py --suite tiny --results /tmp/bench  # seconds: what tests/test_benchmark.py runs
 
-Each run is `python ppo_*.py ...` in a subprocess, exactly what a user would type. Its per-episode CSV is
-copied to `benchmark/results/<suite>/episodes/<experiment>__<seed>.csv` with a `<...>.json` beside it
-(command, wall time); a restarted suite skips every run that has both. Then `results.md`, `results.json`
+Each run is `python ppo_*.py ...` (or `benchmark/sb3_zoo.py`, the peer) in a subprocess, exactly what a user would
+type, ending with EVAL_EPISODES episodes of the deterministic policy. Its per-episode CSV is copied to
+`benchmark/results/<suite>/episodes/<experiment>__<seed>.csv` with a `<...>.json` beside it (command, wall time,
+the evaluation); a restarted suite skips every run that has both. Then `results.md`, `results.json`
 and the plots are written to `benchmark/results/<suite>/` (`--results DIR`: to `DIR/<suite>/` instead).
 """
 
@@ -22,6 +25,7 @@ import concurrent.futures
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -35,6 +39,10 @@ from suites import REPORT_CARTPOLE, REPORT_CARTPOLE_ROWS, Experiment, report_sui
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmark", "results")
+# Each run ends with this many episodes of its deterministic policy (the mean action, or the argmax), on env seeds
+# seed + 10,000 + i that training never saw, observation statistics frozen: the second score of every table.
+EVAL_EPISODES = 10
+EVAL_LINE = re.compile(r"^eval: (\d+) episodes, return (\S+) \+- (\S+)$", re.M)  # what the scripts print
 
 
 def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
@@ -53,7 +61,7 @@ def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
         "--log-dir",
         log_dir,
         "--eval-episodes",
-        "0",
+        str(EVAL_EPISODES),
         *exp.flags,
     ]
     start = time.time()
@@ -68,6 +76,11 @@ def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
     os.replace(stem + ".csv.tmp", stem + ".csv")
     shutil.rmtree(log_dir, ignore_errors=True)
     record = {"command": " ".join(["python", *cmd[1:6], *cmd[8:]]), "wall_s": wall, "summary": proc.stdout.strip()}
+    evaluation = EVAL_LINE.search(proc.stdout)
+    if evaluation is None:
+        raise RuntimeError(f"{exp.name} seed {seed} printed no evaluation line:\n{proc.stdout[-2000:]}")
+    episodes, mean, std = evaluation.groups()
+    record["eval"] = {"episodes": int(episodes), "mean": float(mean), "std": float(std)}
     with open(stem + ".json.tmp", "w") as f:
         json.dump(record, f, indent=1)
     os.replace(stem + ".json.tmp", stem + ".json")  # written last: its presence marks the run as finished
@@ -88,8 +101,9 @@ def rolling_mean(x: np.ndarray, window: int) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
-def run_metrics(ep: dict, wall_s: float, target: float | None) -> dict:
-    """The report's per-run row, plus steps to the target, the final return, wall time and SPS."""
+def run_metrics(ep: dict, wall_s: float, target: float | None, evaluation: dict | None = None) -> dict:
+    """The report's per-run row, plus steps to the target, the final return, the deterministic evaluation's mean
+    return (NaN for a run recorded without one), wall time and SPS."""
     returns, steps = ep["return"], ep["global_step"]
     r20 = rolling_mean(returns, 20)
     full = np.arange(len(returns)) >= 19  # R20 needs 20 episodes
@@ -105,6 +119,7 @@ def run_metrics(ep: dict, wall_s: float, target: float | None) -> dict:
         "steps_to_target": float(steps[hit[0]]) if len(hit) else math.nan,
         "episodes_to_target": float(hit[0] + 1) if len(hit) else math.nan,
         "final_return_100": float(returns[-100:].mean()),
+        "eval_return": math.nan if evaluation is None else evaluation["mean"],
         "wall_s": wall_s,
         "sps": total_steps / wall_s if wall_s > 0 else math.nan,
     }
@@ -118,8 +133,8 @@ def aggregate(exps: list[Experiment], out_dir: str) -> dict:
             stem = os.path.join(out_dir, "episodes", f"{exp.name}__{seed}")
             if os.path.exists(stem + ".json"):
                 with open(stem + ".json") as f:
-                    wall = json.load(f)["wall_s"]
-                runs.append(run_metrics(load_episodes(stem + ".csv"), wall, exp.target))
+                    record = json.load(f)
+                runs.append(run_metrics(load_episodes(stem + ".csv"), record["wall_s"], exp.target, record.get("eval")))
                 seeds.append(seed)
         if runs:
             summary[exp.name] = {
@@ -133,11 +148,12 @@ def aggregate(exps: list[Experiment], out_dir: str) -> dict:
     return summary
 
 
-def mean_std(values: list[float], fmt: str = "{:.1f}") -> str:
+def mean_std(values: list[float], fmt: str = "{:.1f}", none: str = "never") -> str:
+    """Mean ± std over the runs that have a value; `none` where none has one."""
     v = np.array(values, dtype=float)
     ok = v[~np.isnan(v)]
     if len(ok) == 0:
-        return "never"
+        return none
     text = f"{fmt.format(ok.mean())} ± {fmt.format(ok.std())}"
     return text if len(ok) == len(v) else f"{text} ({len(ok)}/{len(v)} seeds)"
 
@@ -151,7 +167,8 @@ def markdown(summary: dict, suite_name: str, command: str) -> str:
     ]
     head = (
         "| experiment | env | seeds | Episodes | R20 | R_avg | T_avg | Terminations | Truncations | "
-        "steps to target | median steps to target | final return (last 100) | wall s | SPS |"
+        "steps to target | median steps to target | final return (last 100) | "
+        f"deterministic eval ({EVAL_EPISODES} episodes) | wall s | SPS |"
     )
     lines += [head, "|" + "---|" * head.count(" | ") + "---|"]
     for name, s in summary.items():
@@ -173,13 +190,14 @@ def markdown(summary: dict, suite_name: str, command: str) -> str:
             f"| {name} | {s['env']} | {seeds} | {col('episodes')} | {col('r20', '{:.2f}')} | "
             f"{col('r_avg', '{:.2f}')} | {col('t_avg', '{:.2f}')} | {col('terminations')} | "
             f"{col('truncations')} | {col('steps_to_target', '{:,.0f}')}{target} | {median} | "
-            f"{col('final_return_100', '{:.1f}')} | {col('wall_s')} | {col('sps', '{:,.0f}')} |"
+            f"{col('final_return_100', '{:.1f}')} | {mean_std([r['eval_return'] for r in runs], none='-')} | "
+            f"{col('wall_s')} | {col('sps', '{:,.0f}')} |"
         )
         if s["report"]:
             r = s["report"]
             lines.append(
                 f"| ↳ the report | {s['env']} | 1 | {r['episodes']} | {r['r20']:.2f} | {r['r_avg']:.2f} | "
-                f"{r['t_avg']:.2f} | {r['terminations']} | {r['truncations']} | | | | | |"
+                f"{r['t_avg']:.2f} | {r['terminations']} | {r['truncations']} | | | | | | |"
             )
     lines += ["", "Flags per experiment (beside `--env`, `--seed`):", ""]
     lines += [f"- `{name}`: `{s['flags'] or '(defaults)'}`" for name, s in summary.items()]
@@ -352,7 +370,7 @@ def plot_defaults_grid(results: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "beyond", "tiny"])
+    parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "peers", "beyond", "tiny"])
     parser.add_argument("--seeds", type=int, default=None, help="seeds per experiment (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (each run uses one torch thread)")
     parser.add_argument("--only", default=None, help="run only experiments whose name contains this")

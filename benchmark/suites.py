@@ -3,6 +3,7 @@
 A suite is a list of `Experiment`s; `suite(name, seeds)` builds one. `run.py` runs them and tabulates the results.
 """
 
+import dataclasses
 from dataclasses import dataclass, field
 
 
@@ -152,6 +153,13 @@ def mujoco_suite(seeds: int | None) -> list[Experiment]:
     return exps
 
 
+def peers_suite(seeds: int | None) -> list[Experiment]:
+    """The peer, SB3's PPO with rl-zoo3's hyperparameters (benchmark/sb3_zoo.py), on each experiment of the defaults
+    and mujoco suites that runs an env as Gymnasium defines it: the same name, env, budget or target, and seeds."""
+    ours = defaults_suite(seeds) + mujoco_suite(seeds)
+    return [dataclasses.replace(e, script="benchmark/sb3_zoo.py") for e in ours if "--env-kwargs" not in e.flags]
+
+
 # ppo_continuous.py's defaults until the MuJoCo preset replaced them (issue 17), spelled out so that the two sets
 # can be compared on envs nobody tuned either on.
 OLD_CONTINUOUS = (
@@ -208,5 +216,11 @@ def tiny_suite(seeds: int | None) -> list[Experiment]:
 def suite(name: str, seeds: int | None) -> list[Experiment]:
     if name == "report":
         return report_suite(seeds or 5)
-    suites = {"defaults": defaults_suite, "mujoco": mujoco_suite, "beyond": beyond_suite, "tiny": tiny_suite}
+    suites = {
+        "defaults": defaults_suite,
+        "mujoco": mujoco_suite,
+        "peers": peers_suite,
+        "beyond": beyond_suite,
+        "tiny": tiny_suite,
+    }
     return suites[name](seeds)
