@@ -400,8 +400,9 @@ def main() -> None:
                 record = fut.result()
                 done += 1
                 eta = (time.time() - start) / done * (len(todo) - done)
+                head = record["summary"].splitlines()[0].split(";")[0]
                 print(
-                    f"[{done}/{len(todo)}] {e.name} seed {s}: {record['summary'].splitlines()[-1].split(';')[0]}  "
+                    f"[{done}/{len(todo)}] {e.name} seed {s}: {head}, eval {record['eval']['mean']:.2f}  "
                     f"(ETA {eta / 60:.1f} min)",
                     flush=True,
                 )

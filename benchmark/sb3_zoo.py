@@ -46,7 +46,10 @@ def fail(message: str) -> None:
 
 def zoo_hyperparams_file() -> str:
     """rl-zoo3's PPO hyperparameter file, found without importing the package (which imports Optuna and more)."""
-    spec = importlib.util.find_spec("rl_zoo3")
+    try:
+        spec = importlib.util.find_spec("rl_zoo3")
+    except ValueError:  # a module blanked out in sys.modules, as the tests do
+        spec = None
     if spec is None or spec.submodule_search_locations is None:
         fail("needs stable-baselines3 and rl-zoo3, the peers extra: pip install -e '.[peers]'")
     return os.path.join(list(spec.submodule_search_locations)[0], "hyperparams", "ppo.yml")

@@ -2,16 +2,18 @@
 benchmark/throughput.py end to end on their tiny suite and preset."""
 
 import csv
+import importlib.metadata
 import importlib.util
 import json
 import os
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCRIPTS
+from conftest import ROOT, SCRIPTS, missing
 
 spec = importlib.util.spec_from_file_location("bench_run", os.path.join(ROOT, "benchmark", "run.py"))
 bench = importlib.util.module_from_spec(spec)
@@ -94,7 +96,8 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
     `--only cartpole` (only its runs happen), then the whole suite (the finished runs are skipped, not redone), then
     `--aggregate-only` (nothing runs). The table's numbers are those of the runs' own CSVs (episodes, R20, R_avg,
     T_avg, terminations, truncations, as mean ± std over seeds), and each CSV agrees with the summary line its
-    script printed; nothing is written into the repository's benchmark/results."""
+    script printed, whose evaluation line the record and the table's evaluation column keep; nothing is written
+    into the repository's benchmark/results."""
     results, suite = tmp_path / "results", tmp_path / "results" / "tiny"
     repo_results = sorted(os.listdir(os.path.join(ROOT, "benchmark", "results")))
 
@@ -116,7 +119,7 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
     assert (suite / "CartPole-v1.png").stat().st_size > 0 and (suite / "Pendulum-v1.png").stat().st_size > 0
     summary = json.loads((suite / "results.json").read_text())
     for name, seeds, shown in (("cartpole", [1, 2], "2"), ("pendulum", [11], "1 (seed 11)")):
-        per_seed = []
+        per_seed, evals = [], []
         for i, seed in enumerate(seeds):
             with open(suite / "episodes" / f"{name}__{seed}.csv") as f:
                 csv_rows = list(csv.DictReader(f))
@@ -133,14 +136,19 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
                     len(returns) - terminated,
                 ]
             )
-            line = json.loads((suite / "episodes" / f"{name}__{seed}.json").read_text())["summary"]
+            record = json.loads((suite / "episodes" / f"{name}__{seed}.json").read_text())
+            line = record["summary"]
             assert line.startswith(f"{len(returns)} episodes, R20 {returns[-20:].mean():.2f}, 2,048 steps"), line
+            evaluation = record["eval"]  # the line the script printed last, as the record keeps it
+            assert line.endswith(f"eval: 10 episodes, return {evaluation['mean']:.2f} +- {evaluation['std']:.2f}")
+            evals.append(evaluation["mean"])
             assert summary[name]["runs"][i]["episodes"] == len(returns)
         values = np.array(per_seed, dtype=float)
         formats = ["{:.1f}", "{:.2f}", "{:.2f}", "{:.2f}", "{:.1f}", "{:.1f}"]
         stats = zip(formats, values.mean(0), values.std(0), strict=True)
         expected = [f"{fmt.format(m)} ± {fmt.format(s)}" for fmt, m, s in stats]
         assert rows[name][2] == shown and rows[name][3:9] == expected, (rows[name], expected)
+        assert rows[name][-3] == f"{np.mean(evals):.1f} ± {np.std(evals):.1f}"  # the deterministic evaluation
     assert sorted(os.listdir(os.path.join(ROOT, "benchmark", "results"))) == repo_results
     assert not [d for d in os.listdir(tmp_path) if d.startswith("ppo_")]  # no run's temporary directory left
 
@@ -161,3 +169,64 @@ def test_throughput_py_end_to_end_on_the_tiny_preset(tmp_path):
     for row in ("env floor", "rollout floor", "update floor", "training, after burn-in", "peak resident memory"):
         assert row in out.stdout, row
     assert not [d for d in os.listdir(tmp_path) if d.startswith("ppo_")]  # the runs' temporary directories are gone
+
+
+def require_peers() -> None:
+    """The peers extra (stable-baselines3, rl-zoo3), found without importing it: skip without it, fail in CI."""
+    for name in ("stable_baselines3", "rl_zoo3"):
+        if importlib.util.find_spec(name) is None:
+            missing(f"{name} is not installed; pip install -e '.[peers]'")
+
+
+@pytest.mark.parametrize(("env", "steps"), [("CartPole-v1", 2048), ("Pendulum-v1", 4096)])
+def test_peer_runs_like_our_scripts_on_a_tiny_budget(tmp_path, monkeypatch, env, steps):
+    """benchmark/sb3_zoo.py through run.py's own run_one, as `--suite peers` runs it: its episodes.csv has our
+    columns and the tables read it (its summary line agrees with the CSV, as our scripts' does), and it ends with
+    an evaluation of EVAL_EPISODES deterministic episodes that the record keeps and the table shows."""
+    require_peers()
+    budget = ["--total-timesteps", str(steps)]
+    exp = bench.Experiment("peer", "benchmark/sb3_zoo.py", env, budget, seeds=1, first_seed=3)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # run_one's temporary run directory
+    record = bench.run_one(exp, 3, str(tmp_path))
+    stem = tmp_path / "episodes" / "peer__3"
+    assert (stem.with_suffix(".csv").read_text().splitlines()[0] + "\n") == HEADER
+    episodes = bench.load_episodes(str(stem) + ".csv")
+    assert len(episodes["return"]) > 5 and set(episodes["terminated"] + episodes["truncated"]) == {1.0}
+    if env == "Pendulum-v1":
+        assert episodes["truncated"].all() and (episodes["length"] == 200).all()
+    line = record["summary"].splitlines()[0]
+    returns = episodes["return"]
+    assert line.startswith(f"{len(returns)} episodes, R20 {returns[-20:].mean():.2f}, {steps:,} steps"), line
+    assert f"rl-zoo3 {importlib.metadata.version('rl-zoo3')}'s {env} entry" in line
+    assert record["eval"]["episodes"] == bench.EVAL_EPISODES and np.isfinite(record["eval"]["mean"])
+    summary = bench.aggregate([exp], str(tmp_path))
+    assert summary["peer"]["runs"][0]["eval_return"] == record["eval"]["mean"]
+    row = table_rows_text(bench.markdown(summary, "peers", "test"))["peer"]
+    assert row[-3] == f"{record['eval']['mean']:.1f} ± 0.0"
+    assert not [d for d in os.listdir(tmp_path) if d.startswith("ppo_")]
+
+
+def test_peer_refuses_an_env_the_zoo_lacks_and_a_missing_extra_in_one_line(tmp_path):
+    """No zoo entry for the id or an older version of it, and stable-baselines3 or rl-zoo3 not installed: one line
+    on stderr naming what to do, exit code 2, no run directory."""
+    require_peers()
+    script = os.path.join(ROOT, "benchmark", "sb3_zoo.py")
+    run = [sys.executable, script, "--env", "FrozenLake-v1", "--log-dir", str(tmp_path)]
+    out = subprocess.run(run, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+    assert "rl-zoo3 has no PPO hyperparameters for FrozenLake-v1 or an older version of it" in out.stderr
+    for blanked in ("stable_baselines3", "rl_zoo3"):
+        code = (
+            f"import runpy, sys; sys.modules[{blanked!r}] = None; "
+            f"sys.argv = [{script!r}, '--env', 'CartPole-v1', '--log-dir', {str(tmp_path)!r}]; "
+            f"runpy.run_path({script!r}, run_name='__main__')"
+        )
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+        assert "the peers extra: pip install -e '.[peers]'" in out.stderr, out.stderr
+    assert os.listdir(tmp_path) == []
+
+
+def table_rows_text(table: str) -> dict[str, list[str]]:
+    rows = [line.strip("|").split(" | ") for line in table.splitlines() if line.startswith("| ")]
+    return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}
