@@ -11,6 +11,7 @@ Usage:
                                                              #   and seeds of defaults and mujoco (sb3_zoo.py)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
     python benchmark/run.py --grid                           # README's picture: the defaults' curves, every env
+    python benchmark/run.py --readme                         # README's results table, ours beside the peer's
     python benchmark/run.py --suite tiny --results /tmp/bench  # seconds: what tests/test_benchmark.py runs
 
 Each run is `python ppo_*.py ...` (or `benchmark/sb3_zoo.py`, the peer) in a subprocess, exactly what a user would
@@ -368,6 +369,76 @@ def plot_defaults_grid(results: str) -> str:
     return path
 
 
+# README.md's results table: each experiment of GRID_SUITES, ours, beside the peers suite's experiment of the same name.
+PEERS = "peers"
+README_HEADER = (
+    "| env | budget | seeds, ours / SB3 | ours: training | ours: eval | SB3 + zoo: training | SB3 + zoo: eval | "
+    "SPS, ours / SB3 |"
+)
+MISSING = "—"  # a cell whose runs have not been made
+
+
+def mean_and_std(values: list[float]) -> str:
+    """Returns as the README shows them, `mean ± std`: no decimals for a mean from 1,000 on, one below."""
+    fmt = "{:,.0f}" if abs(np.mean(values)) >= 1000 else "{:,.1f}"
+    return f"{fmt.format(np.mean(values))} ± {fmt.format(np.std(values))}"
+
+
+def training_cell(s: dict | None) -> str:
+    """Runs stopped at a target: how many reached it, and the median and worst steps to it; other runs: the mean ±
+    std over seeds of the last-100-episode training return."""
+    if s is None:
+        return MISSING
+    runs = s["runs"]
+    if "--target-return" in s["flags"]:
+        steps = np.array([r["steps_to_target"] for r in runs])
+        reached = steps[~np.isnan(steps)]
+        if len(reached) == 0:
+            return f"0/{len(runs)}"
+        return f"{len(reached)}/{len(runs)}, median {np.median(reached):,.0f} steps (worst {reached.max():,.0f})"
+    return mean_and_std([r["final_return_100"] for r in runs])
+
+
+def eval_cell(s: dict | None) -> str:
+    """The deterministic evaluation's mean return, mean ± std over the seeds that have one (how many, if not all)."""
+    values = [r.get("eval_return", math.nan) for r in s["runs"]] if s is not None else []
+    ok = [v for v in values if not math.isnan(v)]
+    if not ok:
+        return MISSING
+    cell = mean_and_std(ok)
+    return cell if len(ok) == len(values) else f"{cell} ({len(ok)} of {len(values)} seeds)"
+
+
+def budget_cell(s: dict) -> str:
+    flags = s["flags"].split()
+    if "--target-return" in flags:
+        return f"R20 {float(flags[flags.index('--target-return') + 1]):g}"
+    steps = int(flags[flags.index("--total-timesteps") + 1])
+    return f"{steps // 1_000_000}M" if steps % 1_000_000 == 0 else f"{steps // 1000}k"
+
+
+def readme_table(results: str) -> str:
+    """README.md's results table, from the committed results.json files: a row per experiment of GRID_SUITES, ours
+    and the peer's side by side (the peer has no run with `--env-kwargs`)."""
+    with open(os.path.join(results, PEERS, "results.json")) as f:
+        peers = json.load(f)
+    lines = [README_HEADER, "|" + "---|" * README_HEADER.count(" | ") + "---|"]
+    for suite_name in GRID_SUITES:
+        with open(os.path.join(results, suite_name, "results.json")) as f:
+            ours = json.load(f)
+        for name, s in ours.items():
+            kwargs = re.search(r"--env-kwargs ((?:(?!--)\S+ ?)+)", s["flags"])
+            label = s["env"] + (f" `--env-kwargs {kwargs.group(1).strip()}`" if kwargs else "")
+            peer = None if kwargs else peers.get(name)
+            n_peer = len(peer["runs"]) if peer else 0
+            sps = f"{np.mean([r['sps'] for r in s['runs']]):,.0f} / "
+            sps += f"{np.mean([r['sps'] for r in peer['runs']]):,.0f}" if peer else MISSING
+            cells = [label, budget_cell(s), f"{len(s['runs'])} / {n_peer}", training_cell(s), eval_cell(s)]
+            cells += [training_cell(peer), eval_cell(peer), sps]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "peers", "beyond", "tiny"])
@@ -377,9 +448,13 @@ def main() -> None:
     parser.add_argument("--aggregate-only", action="store_true", help="skip running; rebuild tables and plots")
     parser.add_argument("--results", default=RESULTS, help="folder of the suites' results (default: benchmark/results)")
     parser.add_argument("--grid", action="store_true", help=f"only draw {GRID_FILE}: the defaults' curves, all envs")
+    parser.add_argument("--readme", action="store_true", help="only print README.md's results table, from the runs")
     opts = parser.parse_args()
     if opts.grid:
         print("plot:", os.path.relpath(plot_defaults_grid(opts.results), ROOT))
+        return
+    if opts.readme:
+        print(readme_table(opts.results), end="")
         return
     if opts.suite is None:
         parser.error("the following arguments are required: --suite (or --grid)")

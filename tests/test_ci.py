@@ -47,3 +47,26 @@ def test_no_test_skips_but_through_conftest():
             text = open(os.path.join(tests, name)).read()
             found = re.findall(r"pytest\.(?:skip|importorskip|mark\.skip|mark\.skipif|mark\.xfail)\b", text)
             assert name == "test_ci.py" or not found, f"{name}: {found}; use conftest.missing / require_module"
+
+
+def readme_block_after(heading: str) -> str:
+    """The first bash block below a README.md heading."""
+    readme = open(os.path.join(ROOT, "README.md")).read()
+    section = readme.split(f"\n{heading}\n", 1)[1]
+    return section.split("```bash\n", 1)[1].split("```", 1)[0].strip()
+
+
+def test_ci_runs_the_readmes_setup_and_test_command_as_written():
+    """.ci/run makes the quick start's virtual environment with python3 and runs the README's test command, the one
+    line of its Tests section, character for character; the quick start's command creates and activates that
+    environment before anything is installed, and ends by training."""
+    ci = open(os.path.join(ROOT, ".ci", "run")).read()
+    test_command = readme_block_after("## Tests")
+    assert "\n" not in test_command and test_command.endswith("python -m pytest -q")
+    assert f"\n{test_command}\n" in ci
+    quick_start = readme_block_after("## Quick start").replace("\\\n", " ")
+    steps = [step.strip() for step in quick_start.split("&&")]
+    assert steps[:2] == ["python3 -m venv .venv", ". .venv/bin/activate"], steps
+    assert "python3 -m venv .venv" in ci and ". .venv/bin/activate" in ci
+    assert steps[-1].startswith("python ppo_discrete.py --env CartPole-v1")
+    assert any(step.startswith("pip install torch") and "whl/cpu" in step for step in steps)

@@ -8,6 +8,7 @@ the README to follow."""
 import glob
 import importlib.util
 import json
+import math
 import os
 import re
 
@@ -20,11 +21,12 @@ spec = importlib.util.spec_from_file_location("bench_run_readme", os.path.join(R
 bench = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(bench)
 
-RESULTS_HEADER = "| env | seeds | our defaults |"
-# "-75.7 ± 0.5 at 500k": mean ± std over seeds of the last-100-episode mean, at a budget of --total-timesteps.
-FINAL = re.compile(r"(-?[\d,]+(?:\.\d+)?) ± ([\d,]+(?:\.\d+)?) at (\d+)(k|M)")
-# "10/10 reach R20 500, median 27,500 steps (worst 41,176)": runs stopped by --target-return.
-SOLVED = re.compile(r"(\d+)/(\d+) reach R20 (-?[\d,.]+), median ([\d,]+) steps \(worst ([\d,]+)\)")
+RESULTS_HEADER = bench.README_HEADER
+# "-75.7 ± 0.5": mean ± std over seeds of the last-100-episode mean, or of the deterministic evaluation's mean.
+FINAL = re.compile(r"(-?[\d,]+(?:\.\d+)?) ± ([\d,]+(?:\.\d+)?)")
+# "10/10, median 27,500 steps (worst 41,176)": runs stopped by --target-return.
+SOLVED = re.compile(r"(\d+)/(\d+), median ([\d,]+) steps \(worst ([\d,]+)\)")
+BUDGET = re.compile(r"R20 (-?[\d.]+)|(\d+)(k|M)")
 
 
 def read(path: str) -> str:
@@ -45,7 +47,8 @@ def assert_shown(text: str, actual: float, what: str) -> None:
 
 def results_table(readme: str) -> list[list[str]]:
     table = readme.split(RESULTS_HEADER, 1)[1].split("\n\n", 1)[0]
-    return [[c.strip() for c in row.strip().strip("|").split("|")] for row in table.strip().splitlines()[2:]]
+    rows = [row for row in table.strip().splitlines() if not row.startswith("|---")]
+    return [[c.strip() for c in row.strip().strip("|").split("|")] for row in rows]
 
 
 def row_label(exp: dict) -> str:
@@ -54,13 +57,17 @@ def row_label(exp: dict) -> str:
     return exp["env"] + (f" `--env-kwargs {kwargs.group(1).strip()}`" if kwargs else "")
 
 
-def committed_experiments(results: str) -> dict[str, dict]:
-    """Row label -> its experiment's entry in `<suite>/results.json`, for every suite the README's table covers."""
+def committed_experiments(results: str) -> dict[str, tuple[dict, dict | None]]:
+    """Row label -> (our experiment's entry in `<suite>/results.json`, the peers suite's entry of the same name, or
+    None), for every suite the README's table covers."""
+    with open(os.path.join(results, bench.PEERS, "results.json")) as f:
+        peers = json.load(f)
     found = {}
     for suite_name in bench.GRID_SUITES:
         with open(os.path.join(results, suite_name, "results.json")) as f:
-            for exp in json.load(f).values():
-                found.setdefault(row_label(exp), exp)
+            for name, exp in json.load(f).items():
+                peer = None if "--env-kwargs" in exp["flags"] else peers.get(name)
+                found.setdefault(row_label(exp), (exp, peer))
     return found
 
 
@@ -69,31 +76,67 @@ def flag_value(flags: str, name: str) -> str | None:
     return match.group(1) if match else None
 
 
+def check_training_cell(cell: str, exp: dict | None, what: str) -> None:
+    """A training cell against its experiment's runs: the target form, mean ± std, or a dash for no runs."""
+    if exp is None:
+        assert cell == bench.MISSING, f"README: {what} shows {cell!r} for runs that are not there"
+        return
+    runs = exp["runs"]
+    if match := SOLVED.fullmatch(cell):
+        solved, total, median, worst = match.groups()
+        steps = np.array([r["steps_to_target"] for r in runs])
+        reached = steps[~np.isnan(steps)]
+        assert (int(solved), int(total)) == (len(reached), len(runs)), f"README: {what} {solved}/{total}"
+        assert_shown(median, float(np.median(reached)), f"{what} median steps")
+        assert_shown(worst, float(reached.max()), f"{what} worst steps")
+    elif match := FINAL.fullmatch(cell):
+        final = [r["final_return_100"] for r in runs]
+        assert_shown(match.group(1), float(np.mean(final)), f"{what} mean")
+        assert_shown(match.group(2), float(np.std(final)), f"{what} std")
+    else:
+        pytest.fail(f"README: {what}'s cell {cell!r} is in neither form this test reads")
+
+
+def check_eval_cell(cell: str, exp: dict | None, what: str) -> None:
+    """An evaluation cell: the mean ± std of the runs' deterministic evaluations, or a dash where none has one."""
+    values = [r.get("eval_return", math.nan) for r in exp["runs"]] if exp is not None else []
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        assert cell == bench.MISSING, f"README: {what} shows {cell!r} for evaluations that are not there"
+        return
+    match = FINAL.match(cell)
+    assert match, f"README: {what}'s cell {cell!r}"
+    assert_shown(match.group(1), float(np.mean(values)), f"{what} mean")
+    assert_shown(match.group(2), float(np.std(values)), f"{what} std")
+
+
 def check_results_table(readme: str, results: str) -> None:
-    """Every figure of ours in README.md's results table, against the committed results.json files."""
+    """Every figure of README.md's results table, ours and the peer's, against the committed results.json files,
+    and the table as a whole against what `run.py --readme` writes from them."""
     experiments = committed_experiments(results)
     rows = results_table(readme)
     assert sorted(r[0] for r in rows) == sorted(experiments), "README's results table: one row per suite env"
-    for env, seeds, ours, *_ in rows:
-        runs, flags = experiments[env]["runs"], experiments[env]["flags"]
-        assert int(seeds) == len(runs), f"README: {env} on {seeds} seeds, results.json has {len(runs)} runs"
-        if match := SOLVED.fullmatch(ours):
-            solved, total, target, median, worst = match.groups()
-            steps = np.array([r["steps_to_target"] for r in runs])
-            reached = steps[~np.isnan(steps)]
-            assert (int(solved), int(total)) == (len(reached), len(runs)), f"README: {env} {solved}/{total}"
-            assert float(flag_value(flags, "--target-return")) == float(target), f"README: {env} target {target}"
-            assert_shown(median, float(np.median(reached)), f"{env} median steps")
-            assert_shown(worst, float(reached.max()), f"{env} worst steps")
-        elif match := FINAL.fullmatch(ours):
-            mean, std, budget, unit = match.groups()
-            final = [r["final_return_100"] for r in runs]
-            assert_shown(mean, float(np.mean(final)), f"{env} mean")
-            assert_shown(std, float(np.std(final)), f"{env} std")
-            steps = int(budget) * (1000 if unit == "k" else 1_000_000)
-            assert int(flag_value(flags, "--total-timesteps")) == steps, f"README: {env} at {budget}{unit}"
-        else:
-            pytest.fail(f"README: {env}'s cell {ours!r} is in neither form this test reads")
+    for env, budget, seeds, ours, ours_eval, peer_training, peer_eval, _ in rows:
+        exp, peer = experiments[env]
+        n_peer = len(peer["runs"]) if peer else 0
+        assert seeds == f"{len(exp['runs'])} / {n_peer}", f"README: {env} seeds {seeds}"
+        for side in (exp, peer):
+            if side is None:
+                continue
+            match = BUDGET.fullmatch(budget)
+            assert match, f"README: {env} budget {budget!r}"
+            target, amount, unit = match.groups()
+            if target is not None:
+                assert float(flag_value(side["flags"], "--target-return")) == float(target), f"README: {env} target"
+            else:
+                steps = int(amount) * (1000 if unit == "k" else 1_000_000)
+                assert int(flag_value(side["flags"], "--total-timesteps")) == steps, f"README: {env} at {budget}"
+        check_training_cell(ours, exp, f"{env} ours")
+        check_eval_cell(ours_eval, exp, f"{env} ours, eval")
+        check_training_cell(peer_training, peer, f"{env} SB3")
+        check_eval_cell(peer_eval, peer, f"{env} SB3, eval")
+    table = readme.split(RESULTS_HEADER, 1)[1].split("\n\n", 1)[0]
+    assert RESULTS_HEADER + table + "\n" == bench.readme_table(results), "README: rerun `benchmark/run.py --readme`"
 
 
 def test_readme_results_table_matches_the_committed_runs():
@@ -105,8 +148,9 @@ def test_a_figure_that_differs_from_the_runs_turns_the_check_red():
     readme = read("README.md")
     rows = results_table(readme)
     for old, new in (
-        (rows[0][2], rows[0][2].replace("median 27,500", "median 27,600")),
-        (rows[1][2], "-75.8 ± 0.5 at 500k"),
+        (rows[0][3], rows[0][3].replace("median 27,500", "median 27,600")),
+        (rows[1][3], "-75.8 ± 0.5"),
+        (rows[1][2], "5 / 1"),
     ):
         assert old != new and old in readme
         with pytest.raises(AssertionError):
