@@ -7,6 +7,7 @@ import glob
 import os
 import re
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -410,3 +411,81 @@ def test_capture_video_without_its_extra_is_refused_in_one_line(kind, missing, t
     assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
     assert lines[0].startswith(f"{FILES[kind]}: error: --capture-video needs the video extra")
     assert "pip install -e '.[video]'" in lines[0] and os.listdir(tmp_path / "runs") == []
+
+
+def layers(net: torch.nn.Sequential) -> list:
+    """An MLP as (out_features) for each Linear and the class name of each other layer."""
+    return [m.out_features if isinstance(m, torch.nn.Linear) else type(m).__name__ for m in net]
+
+
+def test_hidden_sizes_and_activation_shape_both_networks_train_builds(mod, tmp_path):
+    """--hidden-sizes and --activation: the actor and the critic of the agent train builds both have the hidden
+    layers asked for, with the activation asked for between them."""
+    env = env_for(mod, "CartPole-v1", "Pendulum-v1")
+    args = small_args(mod, env=env, hidden_sizes=(8, 5), activation="relu", total_timesteps=64, log_dir=str(tmp_path))
+    agent = mod.train(args)["agent"]
+    num_actions = 2 if mod is not CONTINUOUS else 1
+    assert layers(agent.actor) == [8, "ReLU", 5, "ReLU", num_actions]
+    assert layers(agent.critic) == [8, "ReLU", 5, "ReLU", 1]
+
+
+def test_run_flags_reach_what_they_name(mod, monkeypatch, tmp_path, capsys):
+    """--threads sets torch's intra-op threads, --exp-name is the run directory's second part, --seed seeds numpy
+    and Python's `random` too (for an env or wrapper that draws from them), and --eval-episodes N plays N
+    episodes after training, 0 none (no line, no result, no TensorBoard scalar)."""
+    import random
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    drawn = []
+    spy(monkeypatch, mod, "collect_rollout", lambda a, k: drawn.append((np.random.random(), random.random())))
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: drawn.append(("threads", n)))
+    env = env_for(mod, "CartPole-v1", "Pendulum-v1")
+    args = small_args(mod, env=env, seed=7, threads=3, exp_name="zz", eval_episodes=2, total_timesteps=64)
+    result = mod.train(dataclasses.replace(args, log_dir=str(tmp_path / "a")))
+    assert drawn[0] == ("threads", 3)
+    np.random.seed(7)
+    random.seed(7)
+    assert drawn[1] == (np.random.random(), random.random())
+    assert os.path.basename(result["run_dir"]).split("__")[:3] == [env, "zz", "7"]
+    assert len(result["eval_returns"]) == 2 and "eval: 2 episodes" in capsys.readouterr().out
+    result = mod.train(dataclasses.replace(args, eval_episodes=0, log_dir=str(tmp_path / "b")))
+    assert "eval_returns" not in result and "eval:" not in capsys.readouterr().out
+    acc = EventAccumulator(result["run_dir"])
+    acc.Reload()
+    assert "eval/mean_return" not in acc.Tags()["scalars"]
+
+
+def test_no_norm_obs_and_no_norm_reward_train_on_raw_observations_and_rewards(monkeypatch, tmp_path):
+    """--no-norm-obs --no-norm-reward: train builds neither statistic, and the rollouts it learns from hold the
+    env's own observations and rewards; with the defaults (both on) it builds both and they change the rollout."""
+    rollouts = spy(monkeypatch, CONTINUOUS, "collect_rollout")
+    args = small_args(CONTINUOUS, env="Pendulum-v1", total_timesteps=128)
+    raw = CONTINUOUS.train(dataclasses.replace(args, norm_obs=False, norm_reward=False, log_dir=str(tmp_path / "a")))
+    assert raw["obs_rms"] is None and raw["reward_scaler"] is None
+    for call in rollouts:
+        rollout = call.result[0]
+        assert torch.equal(rollout["rewards"], rollout["raw_rewards"])
+        cos, sin = rollout["obs"][..., 0], rollout["obs"][..., 1]  # Pendulum's own observation: a point on a circle
+        torch.testing.assert_close(cos.square() + sin.square(), torch.ones_like(cos))
+    rollouts.clear()
+    scaled = CONTINUOUS.train(dataclasses.replace(args, log_dir=str(tmp_path / "b")))
+    assert scaled["obs_rms"] is not None and scaled["reward_scaler"] is not None
+    rollout = rollouts[-1].result[0]
+    assert not torch.equal(rollout["rewards"], rollout["raw_rewards"])
+    cos, sin = rollout["obs"][..., 0], rollout["obs"][..., 1]
+    assert (cos.square() + sin.square() - 1).abs().max() > 0.1
+
+
+def test_vectorization_flag_builds_what_it_names(mod):
+    """--vectorization: sync steps Gymnasium's SyncVectorEnv, native CartPole's batched implementation, auto the
+    native one where it exists and no --env-kwargs are given."""
+    env = "CartPole-v1"
+    sync = mod.make_envs(env, {}, 2, "sync")
+    native = mod.make_envs(env, {}, 2, "native")
+    auto = mod.make_envs(env, {}, 2, "auto")
+    assert isinstance(sync, gym.vector.SyncVectorEnv)
+    assert not isinstance(native, gym.vector.SyncVectorEnv) and type(auto) is type(native)
+    assert isinstance(mod.make_envs(env, {"max_episode_steps": 50}, 2, "auto"), gym.vector.SyncVectorEnv)
+    for envs in (sync, native, auto):
+        envs.close()
