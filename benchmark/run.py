@@ -11,7 +11,7 @@ Usage:
                                                              #   and seeds of defaults and mujoco (sb3_zoo.py)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
     python benchmark/run.py --grid                           # README's picture: the defaults' curves, every env
-    python benchmark/run.py --readme                         # README's results table, ours beside the peer's
+    python benchmark/run.py --readme                         # rewrite README's results table, ours and the peer's
     python benchmark/run.py --suite tiny --results /tmp/bench  # seconds: what tests/test_benchmark.py runs
 
 Each run is `python ppo_*.py ...` (or `benchmark/sb3_zoo.py`, the peer) in a subprocess, exactly what a user would
@@ -439,6 +439,17 @@ def readme_table(results: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_readme_table(path: str, table: str) -> None:
+    """Replace the results table in README.md (from its header to the blank line after it) with `table`."""
+    with open(path) as f:
+        text = f.read()
+    start = text.index(README_HEADER)
+    end = text.index("\n\n", start) + 1
+    with open(path, "w") as f:
+        f.write(text[:start] + table + text[end:])
+    print(table, end="")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "peers", "beyond", "tiny"])
@@ -448,13 +459,13 @@ def main() -> None:
     parser.add_argument("--aggregate-only", action="store_true", help="skip running; rebuild tables and plots")
     parser.add_argument("--results", default=RESULTS, help="folder of the suites' results (default: benchmark/results)")
     parser.add_argument("--grid", action="store_true", help=f"only draw {GRID_FILE}: the defaults' curves, all envs")
-    parser.add_argument("--readme", action="store_true", help="only print README.md's results table, from the runs")
+    parser.add_argument("--readme", action="store_true", help="only rewrite README.md's results table from the runs")
     opts = parser.parse_args()
     if opts.grid:
         print("plot:", os.path.relpath(plot_defaults_grid(opts.results), ROOT))
         return
     if opts.readme:
-        print(readme_table(opts.results), end="")
+        write_readme_table(os.path.join(ROOT, "README.md"), readme_table(opts.results))
         return
     if opts.suite is None:
         parser.error("the following arguments are required: --suite (or --grid)")
