@@ -6,7 +6,7 @@ bootstrapping, the autoreset rule, exact resume.
 
 Usage:
     python ppo_continuous.py --env Pendulum-v1                       # train for --total-timesteps
-    python ppo_continuous.py --env Pendulum-v1 --target-return -200  # ...or until R20 reaches -200
+    python ppo_continuous.py --env Pendulum-v1 --target-return -200  # ...or until the last 20 average -200
     python ppo_continuous.py --env HalfCheetah-v5 --total-timesteps 1000000  # the mujoco extra
     python ppo_continuous.py --eval-checkpoint runs/<run>/agent.pt --capture-video
     python ppo_continuous.py --help                                  # every flag, with its meaning
@@ -26,7 +26,14 @@ The file reads top to bottom in PPO's order, in `# %%` cells (VS Code, PyCharm, 
     GAE            advantages and value targets
     Update         the clipped loss, term by term
     Training loop  Algorithm 1 of the paper
-    Plumbing       validation, logs, checkpoints, resume, evaluation: nothing that learns
+    Plumbing       the rollout's fast sampler, validation, logs, checkpoints, resume, evaluation:
+                   nothing that learns
+
+If you have read ppo_discrete.py: its twin on purpose. The Envs, GAE and Update cells are the
+same, byte for byte. What differs is what a continuous action space changes: the Gaussian
+policy and its initial std (Agent, --init-log-std), to_env_action's clip and rescale to the
+env's bounds, RewardScaler (--norm-reward), the rollout's action buffers and scaled rewards,
+and the sampler. `diff ppo_discrete.py ppo_continuous.py` shows each line.
 
 References:
     PPO: Schulman et al. 2017, "Proximal Policy Optimization Algorithms", arXiv:1707.06347
@@ -119,8 +126,8 @@ class Args:
     """Scale rewards by the running std of the discounted return (then clip to +-10);
     the logged returns stay raw."""
     init_log_std: float = -0.5
-    """Initial log-std of the Gaussian policy, in units of half the action range
-    (0: std 1, the whole range)."""
+    """Initial log-std of the Gaussian policy. Actions are in units of half the action range,
+    so 0 is a std of half the range; -0.5, a std of 0.61 half ranges."""
     # Run flags: they change where and how fast a run goes and what it writes, not what it learns.
     device: Literal["auto", "cpu", "cuda", "mps"] = "auto"
     """Torch device. `auto` picks the CPU: for MLPs this small, a GPU spends more time on
@@ -302,30 +309,6 @@ class RewardScaler:
 
 
 # %% Rollout
-def as_function(net: nn.Sequential):
-    """`net` as a plain function: the same ops (a test checks), without nn.Module's per-call
-    machinery, which costs as much as the arithmetic on a few rows. It holds the parameters
-    themselves, so it stays current through the updates."""
-    activations = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu}  # any other layer is called as is
-    layers = []
-    for module in net:
-        if isinstance(module, nn.Linear):
-            layers.append((module.weight, module.bias))
-        else:
-            layers.append(activations.get(type(module), module))
-
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        for layer in layers:
-            if isinstance(layer, tuple):
-                weight, bias = layer
-                x = nn.functional.linear(x, weight, bias)
-            else:
-                x = layer(x)
-        return x
-
-    return forward
-
-
 def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms=None, reward_scaler=None):
     """Step every env `num_steps` times with the current policy.
 
@@ -337,7 +320,8 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
 
     Gymnasium's NEXT_STEP autoreset: the step that ends an episode returns its real final
     observation; the env's next step() ignores its action and only resets. That row is no
-    transition: `valid` is False there, and `flatten_valid` drops it (pitfall 2)."""
+    transition: `valid` is False there, and `flatten_valid` drops it (pitfall 2: training on
+    it would join two episodes)."""
     mode = envs.metadata.get("autoreset_mode")
     if mode != gym.vector.AutoresetMode.NEXT_STEP:
         raise ValueError(f"collect_rollout needs NEXT_STEP autoreset, got {mode}")
@@ -354,17 +338,15 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
 
-    # Speed-up: `actions[t] = agent.act(torch.from_numpy(obs[t]))` gives the very same numbers
-    # (a test checks), at a few times the cost per step (benchmark/acting.py times both).
-    actor = as_function(agent.actor)
-    with torch.inference_mode():
-        std = agent.actor_logstd.exp()
+    # sample(obs) draws an action per env from agent.policy(obs), as agent.act(obs) does, at a
+    # fraction of its cost per step: the fast path is in Plumbing (policy_sampler).
+    with torch.inference_mode():  # acting needs no gradients
+        sample = policy_sampler(agent, device)
         for t in range(num_steps):
             if obs_rms is not None:
                 obs_rms.update(next_obs)
             obs[t] = next_obs if obs_rms is None else obs_rms.normalize(next_obs)
-            mean = actor(torch.from_numpy(obs[t]).to(device))
-            actions[t] = (mean + std * torch.randn_like(mean)).cpu().numpy()
+            actions[t] = sample(obs[t])
             valid[t] = ~autoreset  # False where this step only resets an env whose episode ended
             env_action = to_env_action(actions[t], action_space)
             next_obs, reward, terminated, truncated, _ = envs.step(env_action)
@@ -398,6 +380,9 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     rollout["logprobs"] = logprobs
     rollout["values"] = values
     # next_values[t] is V of the observation after step t: the next row's value, or last_value.
+    # Where an episode ends at step t, row t+1 is its reset row, and what that row holds is the
+    # real final observation step t returned (the reset comes one step later): so values[t+1]
+    # is V(final), the value a truncated episode bootstraps from.
     rollout["next_values"] = torch.cat([values[1:], last_value])
     return rollout, next_obs, autoreset
 
@@ -417,10 +402,11 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
     if not rewards.shape == values.shape == next_values.shape == terminations.shape:
         raise ValueError("compute_gae takes (num_steps, num_envs) tensors of one shape")
     # A terminated episode has no future. A truncated one does, worth V of its final
-    # observation: the time limit is not part of the task (pitfall 1).
+    # observation: the time limit is not part of the task (pitfall 1: bootstrapping no
+    # truncated episode teaches the critic that the time limit ends the world).
     not_terminated = 1.0 - terminations.float()
     # Terminated or truncated, the episode ends there: the recursion must not carry the next
-    # episode's advantage into it (pitfall 3).
+    # episode's advantage into it (pitfall 3: the done flag of the wrong step does).
     not_done = 1.0 - torch.maximum(terminations, truncations).float()
     deltas = rewards + gamma * next_values * not_terminated - values
     # num_steps dependent steps on rows of num_envs floats: numpy does them at a tenth of
@@ -439,7 +425,7 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
 
 def flatten_valid(rollout: dict, advantages: torch.Tensor, returns: torch.Tensor) -> dict:
     """Flatten (num_steps, num_envs) to (batch,) and drop the reset rows, which hold no
-    transition (pitfall 2)."""
+    transition (pitfall 2: their action was ignored by the env)."""
     keep = rollout["valid"].reshape(-1)
     batch = {}
     for key in ("obs", "actions", "logprobs", "values"):
@@ -509,7 +495,8 @@ def ppo_update(agent, optimizer, batch, generator, args, ent_coef: float) -> Upd
 
             # Target KL: once the policy has moved too far from the one that collected the batch,
             # stop the whole update, both loops, before this step. The KL is measured on the
-            # parameters this step would change, not on a stale estimate (pitfall 7).
+            # parameters this step would change, not on a stale estimate (pitfall 7: a stop that
+            # leaves only the inner loop, or checks the KL of the step before, lets it run on).
             if args.target_kl is not None and approx_kl(logratio.detach()) > args.target_kl:
                 kl_too_high = True
                 break
@@ -521,7 +508,7 @@ def ppo_update(agent, optimizer, batch, generator, args, ent_coef: float) -> Upd
                 std = mb_advantages.std()
                 mb_advantages = (mb_advantages - mean) / (std + 1e-8)
             elif args.norm_adv:
-                # One row has no spread: its normalized advantage is 0, not 0 / 0 (pitfall 5).
+                # One row has no spread: its normalized advantage is 0, not 0 / 0 (pitfall 5: NaN).
                 mb_advantages = mb_advantages * 0
 
             # Policy loss: the clipped surrogate objective (eq. 7 of the paper), negated.
@@ -592,13 +579,14 @@ class LoopState:
         )
 
 
-def track_episodes(state: LoopState, rewards, rollout, target_return, target_window) -> list:
-    """Add a rollout's raw rewards to each env's episode and advance the step count.
+def track_episodes(state: LoopState, rollout: dict, target_return, target_window) -> tuple[list, int]:
+    """Add a rollout's raw rewards to each env's episode; count the episodes that ended.
 
-    Returns the episodes that ended, as (global step, env index, return, length, terminated).
-    Once the last `target_window` returns average `target_return` or more, the run is solved:
-    the step count stops at that episode's end, and what came after it is not part of the run."""
-    rewards = rewards.cpu().numpy()
+    Returns those episodes, as (global step, env index, return, length, terminated), and the env
+    steps of the rollout that are part of the run: all of them, unless the last `target_window`
+    returns average `target_return` or more. Then the run is solved, and it ends with the episode
+    that got there."""
+    rewards = rollout["raw_rewards"].cpu().numpy()  # what the env gave, not the scaled rewards
     valid = rollout["valid"].cpu().numpy()
     terminations = rollout["terminations"].cpu().numpy()
     ends = terminations | rollout["truncations"].cpu().numpy()
@@ -630,13 +618,13 @@ def track_episodes(state: LoopState, rewards, rollout, target_return, target_win
             steps_used = (t + 1) * num_envs
             break
     state.recent_returns = state.recent_returns[-target_window:]
-    state.global_step += steps_used
-    return episodes
+    return episodes, steps_used
 
 
 def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     """PPO, Algorithm 1 of the paper: collect a rollout, estimate advantages with GAE, take K
-    epochs of minibatch steps on the clipped loss; repeat. `resume`: (path, checkpoint)."""
+    epochs of minibatch steps on the clipped loss; repeat. `resume`: (path, checkpoint). A
+    non-finite loss raises FloatingPointError, the logs and the last checkpoint kept."""
     device = torch.device("cpu" if args.device == "auto" else args.device)
     num_iterations = args.total_timesteps // (args.num_envs * args.num_steps)
     seed_everything(args.seed, args.torch_deterministic and device.type != "cpu", args.threads)
@@ -652,13 +640,13 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     state = LoopState.begin(first_obs=envs.reset(seed=args.seed)[0])
     if resume is not None:
         state = restore_run(resume, envs, agent, optimizer, obs_rms, reward_scaler, generator)
-    out = RunOutput(args, resume, state)  # the run directory, TensorBoard, episodes.csv
 
     def checkpoint(path: str) -> None:
-        out.flush()  # the TensorBoard events up to this step first: a resume finds them all
         save_checkpoint(path, agent, optimizer, args, obs_rms, reward_scaler, envs, generator, state)
 
-    with stop_on_signal() as interrupted:
+    # What the run writes and keeps (the run directory, logs, evaluations, checkpoints): Plumbing.
+    out = RunOutput(args, resume, state, checkpoint)
+    with stop_on_signal() as interrupted, out.on_divergence(state):
         while state.iteration < num_iterations and not state.solved:  # resumed: from its checkpoint
             state.iteration += 1
             # The learning rate and the entropy bonus decay linearly to 0 over the run.
@@ -668,11 +656,12 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             ent_coef = args.ent_coef * frac if args.anneal_ent else args.ent_coef
 
             # 1. Run the policy for num_steps steps in each env.
-            rollout_start = time.perf_counter()
+            out.timer("rollout")
             rollout, state.next_obs, state.autoreset = collect_rollout(
                 envs, agent, state.next_obs, state.autoreset, args.num_steps, device, obs_rms, reward_scaler
             )
-            episodes = track_episodes(state, rollout["raw_rewards"], rollout, args.target_return, args.target_window)
+            episodes, steps = track_episodes(state, rollout, args.target_return, args.target_window)
+            state.global_step += steps
             out.log_episodes(episodes)
             if state.solved:
                 break
@@ -690,33 +679,59 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             batch = flatten_valid(rollout, advantages, returns)
 
             # 3. Optimize the clipped loss for K epochs of minibatch steps.
-            update_start = time.perf_counter()
-            try:
-                update = ppo_update(agent, optimizer, batch, generator, args, ent_coef)
-            except FloatingPointError as error:
-                out.diverged(error, state)  # where it happened, with the logs kept
-                sys.exit(1)
-            stats = update_stats(batch, update, args.clip_coef)
-            out.log_iteration(state, optimizer.param_groups[0]["lr"], ent_coef, stats, rollout_start, update_start)
-
-            # Plumbing: evaluations and checkpoints change what a run keeps, not what it learns.
-            if args.eval_every and state.iteration % args.eval_every == 0:
-                evaluate_now(agent, args, out, device, obs_rms, state)
-            if args.save_best and is_new_best(state, args):
-                checkpoint(out.best_path)  # after the update that ended the best iteration
-            if args.save_every and state.iteration % args.save_every == 0:
-                checkpoint(out.checkpoint_path)
+            out.timer("update")
+            update = ppo_update(agent, optimizer, batch, generator, args, ent_coef)
+            out.log_iteration(state, optimizer.param_groups[0]["lr"], ent_coef, batch, update)
+            out.evaluate_and_save(state, agent, obs_rms, device)  # as --eval-every and --save-* ask
             if interrupted:
                 break
-        if args.save_best and state.solved and is_new_best(state, args):
-            checkpoint(out.best_path)  # the policy that reached --target-return
-        if args.save_model or args.save_every or interrupted:
-            checkpoint(out.checkpoint_path)
+        out.save_at_end(state, interrupted)
     envs.close()
     return finish(args, out, state, interrupted, agent, obs_rms, reward_scaler, device)
 
 
-# %% Plumbing: validation, seeding, logging, checkpoints and exact resume, evaluation, main
+# %% Plumbing: the rollout's fast sampler, validation, seeding, logging, checkpoints and exact resume, evaluation, main
+def policy_sampler(agent: Agent, device: torch.device):
+    """A function obs -> actions that draws one action per env from `agent.policy(obs)`, as
+    `agent.act(obs)` does, with the very same numbers (a test checks), at a fraction of its cost
+    on a few rows (benchmark/acting.py times both): the actor runs as a plain function
+    (`plain_forward`), and the std is computed once. Build and call it in torch.inference_mode(),
+    anew for each rollout."""
+    actor = plain_forward(agent.actor)
+    std = agent.actor_logstd.exp()
+
+    def sample(obs: np.ndarray) -> np.ndarray:
+        mean = actor(torch.from_numpy(obs).to(device))
+        return (mean + std * torch.randn_like(mean)).cpu().numpy()
+
+    return sample
+
+
+def plain_forward(net: nn.Sequential):
+    """`net`'s forward pass as a plain function: the same ops (a test checks), without nn.Module's
+    per-call machinery, which costs as much as the arithmetic on a few rows. It holds the
+    parameters themselves, so it stays current through the updates. A layer other than Linear,
+    Tanh and ReLU runs as the module it is."""
+    activations = {nn.Tanh: torch.tanh, nn.ReLU: torch.relu}
+    layers = []
+    for module in net:
+        if isinstance(module, nn.Linear):
+            layers.append((module.weight, module.bias))
+        else:
+            layers.append(activations.get(type(module), module))
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for layer in layers:
+            if isinstance(layer, tuple):
+                weight, bias = layer
+                x = nn.functional.linear(x, weight, bias)
+            else:
+                x = layer(x)
+        return x
+
+    return forward
+
+
 def fail(message: str) -> None:
     """Bad input ends the program with one line on stderr and exit code 2, before anything is built."""
     print(f"{SCRIPT}: error: {message}", file=sys.stderr)
@@ -859,7 +874,7 @@ def stop_on_signal():
 class RunOutput:
     """What a run writes but its checkpoint: TensorBoard events, episodes.csv, the progress line (resumed: appended)."""
 
-    def __init__(self, args: Args, resume: tuple[str, dict] | None, state: LoopState):
+    def __init__(self, args: Args, resume: tuple[str, dict] | None, state: LoopState, checkpoint):
         self.args, self.eval_seed = args, args.seed + 10_000  # evaluation episodes the training never saw
         name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.run_dir = os.path.dirname(os.path.abspath(resume[0])) if resume else os.path.join(args.log_dir, name)
@@ -892,6 +907,43 @@ class RunOutput:
             print(f"resuming {self.run_dir} at step {state.global_step:,} of {args.total_timesteps:,}")
         self.start_time, self.start_step = time.time(), state.global_step
         self.last_print, self.tty = 0.0, sys.stderr.isatty()
+        self.checkpoint = checkpoint  # path -> None: writes the run's checkpoint there
+        self.timers: dict[str, float] = {}  # phase -> when it started, for perf/*_seconds
+
+    def timer(self, phase: str) -> None:
+        """Mark the start of an iteration's "rollout" (env steps, acting, episodes, GAE) or "update"."""
+        self.timers[phase] = time.perf_counter()
+
+    def save(self, path: str) -> None:
+        self.flush()  # the TensorBoard events up to this step first: a resume finds them all
+        self.checkpoint(path)
+
+    def evaluate_and_save(self, state: LoopState, agent, obs_rms, device) -> None:
+        """After an iteration: --eval-every's evaluation, then --save-best's and --save-every's checkpoints. They
+        change what a run keeps, not what it learns."""
+        args = self.args
+        if args.eval_every and state.iteration % args.eval_every == 0:
+            evaluate_now(agent, args, self, device, obs_rms, state)
+        if args.save_best and is_new_best(state, args):
+            self.save(self.best_path)  # after the update that ended the best iteration
+        if args.save_every and state.iteration % args.save_every == 0:
+            self.save(self.checkpoint_path)
+
+    def save_at_end(self, state: LoopState, interrupted: list[str]) -> None:
+        """The policy that reached --target-return, if a new best; agent.pt with --save-model, --save-every, Ctrl-C."""
+        if self.args.save_best and state.solved and is_new_best(state, self.args):
+            self.save(self.best_path)
+        if self.args.save_model or self.args.save_every or interrupted:
+            self.save(self.checkpoint_path)
+
+    @contextlib.contextmanager
+    def on_divergence(self, state: LoopState):
+        """A FloatingPointError from ppo_update: say where in a line, keep the logs that show how; re-raise it."""
+        try:
+            yield
+        except FloatingPointError as error:
+            self.diverged(error, state)
+            raise
 
     def progress(self, step: int, recent: float, sps: float, final: bool = False) -> None:
         """One live console line, redrawn at most 4 times a second (every 10 s when not a tty); `final` ends it."""
@@ -920,8 +972,10 @@ class RunOutput:
     def log_scalar(self, tag: str, value: float, step: int) -> None:
         self.events.append((step, time.time(), {tag: value}))
 
-    def log_iteration(self, state: LoopState, lr: float, ent_coef: float, stats: dict, rollout_start, update_start):
+    def log_iteration(self, state: LoopState, lr: float, ent_coef: float, batch: dict, update: UpdateResult):
+        """The progress line, and the iteration's schedules, update diagnostics and timings in TensorBoard."""
         update_end = time.perf_counter()
+        stats = update_stats(batch, update, self.args.clip_coef)
         sps = (state.global_step - self.start_step) / (time.time() - self.start_time)
         recent = float(np.mean(state.recent_returns)) if state.recent_returns else float("nan")
         self.progress(state.global_step, recent, sps)
@@ -929,8 +983,8 @@ class RunOutput:
             "charts/learning_rate": lr,
             "charts/ent_coef": ent_coef,
             "charts/SPS": sps,
-            "perf/rollout_seconds": update_start - rollout_start,  # env steps, acting, episodes, GAE
-            "perf/update_seconds": update_end - update_start,
+            "perf/rollout_seconds": self.timers["update"] - self.timers["rollout"],
+            "perf/update_seconds": update_end - self.timers["update"],
         }
         for key, value in stats.items():
             scalars[f"losses/{key}"] = value
@@ -1212,10 +1266,18 @@ def main() -> None:
                 "(its own Adam); it can still be evaluated with --eval-checkpoint"
             )
         check_env(saved.env, saved.env_kwargs, saved.capture_video)
-        train(saved, resume=(args.resume, state))
+        train_or_exit(saved, resume=(args.resume, state))
     else:
         check_env(args.env, args.env_kwargs, args.capture_video)
-        train(args)
+        train_or_exit(args)
+
+
+def train_or_exit(args: Args, resume: tuple[str, dict] | None = None) -> None:
+    """`train`, and exit code 1 if it diverged: its line on stderr already says where."""
+    try:
+        train(args, resume)
+    except FloatingPointError:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

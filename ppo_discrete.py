@@ -5,7 +5,7 @@ that make PPO work: time-limit bootstrapping, the autoreset rule, exact resume.
 
 Usage:
     python ppo_discrete.py --env CartPole-v1                      # train for --total-timesteps
-    python ppo_discrete.py --env CartPole-v1 --target-return 500  # ...or until R20 reaches 500
+    python ppo_discrete.py --env CartPole-v1 --target-return 500  # ...or until the last 20 returns average 500
     python ppo_discrete.py --env Acrobot-v1 --total-timesteps 500000 --save-model
     python ppo_discrete.py --eval-checkpoint runs/<run>/agent.pt --capture-video
     python ppo_discrete.py --help                                 # every flag, with its meaning
@@ -24,7 +24,8 @@ The file reads top to bottom in PPO's order, in `# %%` cells (VS Code, PyCharm, 
     GAE            advantages and value targets
     Update         the clipped loss, term by term
     Training loop  Algorithm 1 of the paper
-    Plumbing       validation, logs, checkpoints, resume, evaluation: nothing that learns
+    Plumbing       the rollout's fast sampler, validation, logs, checkpoints, resume, evaluation:
+                   nothing that learns
 
 References:
     PPO: Schulman et al. 2017, "Proximal Policy Optimization Algorithms", arXiv:1707.06347
@@ -263,35 +264,6 @@ class RunningMeanStd:
 
 
 # %% Rollout
-def as_numpy(net: nn.Sequential):
-    """`net` as a numpy function, for acting on a few rows (see collect_rollout). Its logits
-    differ from torch's by float rounding (~1e-6). The arrays are views of the parameters on CPU
-    but copies on other devices: build it anew after each update."""
-    activations = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
-    layers = []
-    for module in net:
-        if isinstance(module, nn.Linear):
-            weight = module.weight.detach().cpu().numpy().T
-            bias = module.bias.detach().cpu().numpy()
-            layers.append((weight, bias))
-        elif type(module) in activations:
-            layers.append(activations[type(module)])
-        else:
-            name = type(module).__name__
-            raise TypeError(f"as_numpy has no numpy version of {name}: add one to its table")
-
-    def forward(x: np.ndarray) -> np.ndarray:
-        for layer in layers:
-            if isinstance(layer, tuple):
-                weight, bias = layer
-                x = x @ weight + bias
-            else:
-                x = layer(x)
-        return x
-
-    return forward
-
-
 def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms=None):
     """Step every env `num_steps` times with the current policy.
 
@@ -301,7 +273,8 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
 
     Gymnasium's NEXT_STEP autoreset: the step that ends an episode returns its real final
     observation; the env's next step() ignores its action and only resets. That row is no
-    transition: `valid` is False there, and `flatten_valid` drops it (pitfall 2)."""
+    transition: `valid` is False there, and `flatten_valid` drops it (pitfall 2: training on
+    it would join two episodes)."""
     mode = envs.metadata.get("autoreset_mode")
     if mode != gym.vector.AutoresetMode.NEXT_STEP:
         raise ValueError(f"collect_rollout needs NEXT_STEP autoreset, got {mode}")
@@ -316,26 +289,21 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     truncations = np.zeros((num_steps, num_envs), dtype=bool)
     valid = np.zeros((num_steps, num_envs), dtype=bool)
 
-    # Speed-up: `actions[t] = agent.act(torch.from_numpy(obs[t]))` samples the same policy, but
-    # on a few rows numpy ops cost a fraction of torch's (benchmark/acting.py times both).
-    # Gumbel-max trick: argmax(logits + g), g = -log(E), E ~ Exponential(1), samples
-    # softmax(logits). The noise of all steps at once, from torch's generator, which --seed sets.
-    actor = as_numpy(agent.actor)
-    exponential = torch.empty(num_steps, num_envs, envs.single_action_space.n).exponential_()
-    gumbel = (-exponential.log()).numpy()
-
-    for t in range(num_steps):
-        if obs_rms is not None:
-            obs_rms.update(next_obs)
-        obs[t] = next_obs if obs_rms is None else obs_rms.normalize(next_obs)
-        logits = actor(obs[t])
-        actions[t] = (logits + gumbel[t]).argmax(-1)
-        valid[t] = ~autoreset  # False where this step only resets an env whose episode ended
-        next_obs, reward, terminated, truncated, _ = envs.step(actions[t])
-        rewards[t] = reward
-        terminations[t] = terminated
-        truncations[t] = truncated
-        autoreset = terminated | truncated
+    # sample(obs) draws an action per env from agent.policy(obs), as agent.act(obs) does, at a
+    # fraction of its cost per step: the fast path is in Plumbing (policy_sampler).
+    with torch.inference_mode():  # acting needs no gradients
+        sample = policy_sampler(agent, num_steps, num_envs, envs.single_action_space.n)
+        for t in range(num_steps):
+            if obs_rms is not None:
+                obs_rms.update(next_obs)
+            obs[t] = next_obs if obs_rms is None else obs_rms.normalize(next_obs)
+            actions[t] = sample(obs[t])
+            valid[t] = ~autoreset  # False where this step only resets an env whose episode ended
+            next_obs, reward, terminated, truncated, _ = envs.step(actions[t])
+            rewards[t] = reward
+            terminations[t] = terminated
+            truncations[t] = truncated
+            autoreset = terminated | truncated
     obs[num_steps] = next_obs if obs_rms is None else obs_rms.normalize(next_obs)
 
     arrays = {
@@ -357,6 +325,9 @@ def collect_rollout(envs, agent, next_obs, autoreset, num_steps, device, obs_rms
     rollout["logprobs"] = logprobs
     rollout["values"] = values
     # next_values[t] is V of the observation after step t: the next row's value, or last_value.
+    # Where an episode ends at step t, row t+1 is its reset row, and what that row holds is the
+    # real final observation step t returned (the reset comes one step later): so values[t+1]
+    # is V(final), the value a truncated episode bootstraps from.
     rollout["next_values"] = torch.cat([values[1:], last_value])
     return rollout, next_obs, autoreset
 
@@ -376,10 +347,11 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
     if not rewards.shape == values.shape == next_values.shape == terminations.shape:
         raise ValueError("compute_gae takes (num_steps, num_envs) tensors of one shape")
     # A terminated episode has no future. A truncated one does, worth V of its final
-    # observation: the time limit is not part of the task (pitfall 1).
+    # observation: the time limit is not part of the task (pitfall 1: bootstrapping no
+    # truncated episode teaches the critic that the time limit ends the world).
     not_terminated = 1.0 - terminations.float()
     # Terminated or truncated, the episode ends there: the recursion must not carry the next
-    # episode's advantage into it (pitfall 3).
+    # episode's advantage into it (pitfall 3: the done flag of the wrong step does).
     not_done = 1.0 - torch.maximum(terminations, truncations).float()
     deltas = rewards + gamma * next_values * not_terminated - values
     # num_steps dependent steps on rows of num_envs floats: numpy does them at a tenth of
@@ -398,7 +370,7 @@ def compute_gae(rewards, values, next_values, terminations, truncations, gamma, 
 
 def flatten_valid(rollout: dict, advantages: torch.Tensor, returns: torch.Tensor) -> dict:
     """Flatten (num_steps, num_envs) to (batch,) and drop the reset rows, which hold no
-    transition (pitfall 2)."""
+    transition (pitfall 2: their action was ignored by the env)."""
     keep = rollout["valid"].reshape(-1)
     batch = {}
     for key in ("obs", "actions", "logprobs", "values"):
@@ -468,7 +440,8 @@ def ppo_update(agent, optimizer, batch, generator, args, ent_coef: float) -> Upd
 
             # Target KL: once the policy has moved too far from the one that collected the batch,
             # stop the whole update, both loops, before this step. The KL is measured on the
-            # parameters this step would change, not on a stale estimate (pitfall 7).
+            # parameters this step would change, not on a stale estimate (pitfall 7: a stop that
+            # leaves only the inner loop, or checks the KL of the step before, lets it run on).
             if args.target_kl is not None and approx_kl(logratio.detach()) > args.target_kl:
                 kl_too_high = True
                 break
@@ -480,7 +453,7 @@ def ppo_update(agent, optimizer, batch, generator, args, ent_coef: float) -> Upd
                 std = mb_advantages.std()
                 mb_advantages = (mb_advantages - mean) / (std + 1e-8)
             elif args.norm_adv:
-                # One row has no spread: its normalized advantage is 0, not 0 / 0 (pitfall 5).
+                # One row has no spread: its normalized advantage is 0, not 0 / 0 (pitfall 5: NaN).
                 mb_advantages = mb_advantages * 0
 
             # Policy loss: the clipped surrogate objective (eq. 7 of the paper), negated.
@@ -551,13 +524,14 @@ class LoopState:
         )
 
 
-def track_episodes(state: LoopState, rewards, rollout, target_return, target_window) -> list:
-    """Add a rollout's raw rewards to each env's episode and advance the step count.
+def track_episodes(state: LoopState, rollout: dict, target_return, target_window) -> tuple[list, int]:
+    """Add a rollout's rewards to each env's episode; count the episodes that ended.
 
-    Returns the episodes that ended, as (global step, env index, return, length, terminated).
-    Once the last `target_window` returns average `target_return` or more, the run is solved:
-    the step count stops at that episode's end, and what came after it is not part of the run."""
-    rewards = rewards.cpu().numpy()
+    Returns those episodes, as (global step, env index, return, length, terminated), and the env
+    steps of the rollout that are part of the run: all of them, unless the last `target_window`
+    returns average `target_return` or more. Then the run is solved, and it ends with the episode
+    that got there."""
+    rewards = rollout["rewards"].cpu().numpy()
     valid = rollout["valid"].cpu().numpy()
     terminations = rollout["terminations"].cpu().numpy()
     ends = terminations | rollout["truncations"].cpu().numpy()
@@ -589,13 +563,13 @@ def track_episodes(state: LoopState, rewards, rollout, target_return, target_win
             steps_used = (t + 1) * num_envs
             break
     state.recent_returns = state.recent_returns[-target_window:]
-    state.global_step += steps_used
-    return episodes
+    return episodes, steps_used
 
 
 def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     """PPO, Algorithm 1 of the paper: collect a rollout, estimate advantages with GAE, take K
-    epochs of minibatch steps on the clipped loss; repeat. `resume`: (path, checkpoint)."""
+    epochs of minibatch steps on the clipped loss; repeat. `resume`: (path, checkpoint). A
+    non-finite loss raises FloatingPointError, the logs and the last checkpoint kept."""
     device = torch.device("cpu" if args.device == "auto" else args.device)
     num_iterations = args.total_timesteps // (args.num_envs * args.num_steps)
     seed_everything(args.seed, args.torch_deterministic and device.type != "cpu", args.threads)
@@ -610,13 +584,13 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
     state = LoopState.begin(first_obs=envs.reset(seed=args.seed)[0])
     if resume is not None:
         state = restore_run(resume, envs, agent, optimizer, obs_rms, generator)
-    out = RunOutput(args, resume, state)  # the run directory, TensorBoard, episodes.csv
 
     def checkpoint(path: str) -> None:
-        out.flush()  # the TensorBoard events up to this step first: a resume finds them all
         save_checkpoint(path, agent, optimizer, args, obs_rms, envs, generator, state)
 
-    with stop_on_signal() as interrupted:
+    # What the run writes and keeps (the run directory, logs, evaluations, checkpoints): Plumbing.
+    out = RunOutput(args, resume, state, checkpoint)
+    with stop_on_signal() as interrupted, out.on_divergence(state):
         while state.iteration < num_iterations and not state.solved:  # resumed: from its checkpoint
             state.iteration += 1
             # The learning rate and the entropy bonus decay linearly to 0 over the run.
@@ -626,11 +600,12 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             ent_coef = args.ent_coef * frac if args.anneal_ent else args.ent_coef
 
             # 1. Run the policy for num_steps steps in each env.
-            rollout_start = time.perf_counter()
+            out.timer("rollout")
             rollout, state.next_obs, state.autoreset = collect_rollout(
                 envs, agent, state.next_obs, state.autoreset, args.num_steps, device, obs_rms
             )
-            episodes = track_episodes(state, rollout["rewards"], rollout, args.target_return, args.target_window)
+            episodes, steps = track_episodes(state, rollout, args.target_return, args.target_window)
+            state.global_step += steps
             out.log_episodes(episodes)
             if state.solved:
                 break
@@ -648,33 +623,64 @@ def train(args: Args, resume: tuple[str, dict] | None = None) -> dict:
             batch = flatten_valid(rollout, advantages, returns)
 
             # 3. Optimize the clipped loss for K epochs of minibatch steps.
-            update_start = time.perf_counter()
-            try:
-                update = ppo_update(agent, optimizer, batch, generator, args, ent_coef)
-            except FloatingPointError as error:
-                out.diverged(error, state)  # where it happened, with the logs kept
-                sys.exit(1)
-            stats = update_stats(batch, update, args.clip_coef)
-            out.log_iteration(state, optimizer.param_groups[0]["lr"], ent_coef, stats, rollout_start, update_start)
-
-            # Plumbing: evaluations and checkpoints change what a run keeps, not what it learns.
-            if args.eval_every and state.iteration % args.eval_every == 0:
-                evaluate_now(agent, args, out, device, obs_rms, state)
-            if args.save_best and is_new_best(state, args):
-                checkpoint(out.best_path)  # after the update that ended the best iteration
-            if args.save_every and state.iteration % args.save_every == 0:
-                checkpoint(out.checkpoint_path)
+            out.timer("update")
+            update = ppo_update(agent, optimizer, batch, generator, args, ent_coef)
+            out.log_iteration(state, optimizer.param_groups[0]["lr"], ent_coef, batch, update)
+            out.evaluate_and_save(state, agent, obs_rms, device)  # as --eval-every and --save-* ask
             if interrupted:
                 break
-        if args.save_best and state.solved and is_new_best(state, args):
-            checkpoint(out.best_path)  # the policy that reached --target-return
-        if args.save_model or args.save_every or interrupted:
-            checkpoint(out.checkpoint_path)
+        out.save_at_end(state, interrupted)
     envs.close()
     return finish(args, out, state, interrupted, agent, obs_rms, device)
 
 
-# %% Plumbing: validation, seeding, logging, checkpoints and exact resume, evaluation, main
+# %% Plumbing: the rollout's fast sampler, validation, seeding, logging, checkpoints and exact resume, evaluation, main
+def policy_sampler(agent: Agent, num_steps: int, num_envs: int, num_actions: int):
+    """A function obs -> actions that draws one action per env from `agent.policy(obs)`, as
+    `agent.act(obs)` does, for the `num_steps` steps of one rollout, at a fraction of its cost on
+    a few rows (benchmark/acting.py times both; a test checks the actions follow softmax). Two
+    speed-ups: the actor runs in numpy (`plain_forward`), and the Gumbel-max trick samples:
+    argmax(logits + g), g = -log(E), E ~ Exponential(1), is a draw from softmax(logits). The noise
+    of all the steps is drawn at once, from torch's generator, which --seed sets."""
+    actor = plain_forward(agent.actor)
+    exponential = torch.empty(num_steps, num_envs, num_actions).exponential_()
+    noise = iter((-exponential.log()).numpy())  # a row per step
+
+    def sample(obs: np.ndarray) -> np.ndarray:
+        return (actor(obs) + next(noise)).argmax(-1)
+
+    return sample
+
+
+def plain_forward(net: nn.Sequential):
+    """`net`'s forward pass as a plain function, here on numpy arrays: on a few rows numpy costs a
+    fraction of torch's per-op overhead. Its logits differ from torch's by float rounding (~1e-6).
+    The arrays are views of the parameters on CPU but copies on other devices: build it anew
+    after each update. A layer other than Linear, Tanh and ReLU runs as the module it is."""
+    activations = {nn.Tanh: np.tanh, nn.ReLU: lambda x: np.maximum(x, 0.0)}
+    layers = []
+    for module in net:
+        if isinstance(module, nn.Linear):
+            weight = module.weight.detach().cpu().numpy().T
+            bias = module.bias.detach().cpu().numpy()
+            layers.append((weight, bias))
+        elif type(module) in activations:
+            layers.append(activations[type(module)])
+        else:  # module=module: bind this layer, not the loop's last
+            layers.append(lambda x, module=module: module(torch.from_numpy(x)).detach().numpy())
+
+    def forward(x: np.ndarray) -> np.ndarray:
+        for layer in layers:
+            if isinstance(layer, tuple):
+                weight, bias = layer
+                x = x @ weight + bias
+            else:
+                x = layer(x)
+        return x
+
+    return forward
+
+
 def fail(message: str) -> None:
     """Bad input ends the program with one line on stderr and exit code 2, before anything is built."""
     print(f"{SCRIPT}: error: {message}", file=sys.stderr)
@@ -815,7 +821,7 @@ def stop_on_signal():
 class RunOutput:
     """What a run writes but its checkpoint: TensorBoard events, episodes.csv, the progress line (resumed: appended)."""
 
-    def __init__(self, args: Args, resume: tuple[str, dict] | None, state: LoopState):
+    def __init__(self, args: Args, resume: tuple[str, dict] | None, state: LoopState, checkpoint):
         self.args, self.eval_seed = args, args.seed + 10_000  # evaluation episodes the training never saw
         name = f"{args.env.replace('/', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.run_dir = os.path.dirname(os.path.abspath(resume[0])) if resume else os.path.join(args.log_dir, name)
@@ -848,6 +854,43 @@ class RunOutput:
             print(f"resuming {self.run_dir} at step {state.global_step:,} of {args.total_timesteps:,}")
         self.start_time, self.start_step = time.time(), state.global_step
         self.last_print, self.tty = 0.0, sys.stderr.isatty()
+        self.checkpoint = checkpoint  # path -> None: writes the run's checkpoint there
+        self.timers: dict[str, float] = {}  # phase -> when it started, for perf/*_seconds
+
+    def timer(self, phase: str) -> None:
+        """Mark the start of an iteration's "rollout" (env steps, acting, episodes, GAE) or "update"."""
+        self.timers[phase] = time.perf_counter()
+
+    def save(self, path: str) -> None:
+        self.flush()  # the TensorBoard events up to this step first: a resume finds them all
+        self.checkpoint(path)
+
+    def evaluate_and_save(self, state: LoopState, agent, obs_rms, device) -> None:
+        """After an iteration: --eval-every's evaluation, then --save-best's and --save-every's checkpoints. They
+        change what a run keeps, not what it learns."""
+        args = self.args
+        if args.eval_every and state.iteration % args.eval_every == 0:
+            evaluate_now(agent, args, self, device, obs_rms, state)
+        if args.save_best and is_new_best(state, args):
+            self.save(self.best_path)  # after the update that ended the best iteration
+        if args.save_every and state.iteration % args.save_every == 0:
+            self.save(self.checkpoint_path)
+
+    def save_at_end(self, state: LoopState, interrupted: list[str]) -> None:
+        """The policy that reached --target-return, if a new best; agent.pt with --save-model, --save-every, Ctrl-C."""
+        if self.args.save_best and state.solved and is_new_best(state, self.args):
+            self.save(self.best_path)
+        if self.args.save_model or self.args.save_every or interrupted:
+            self.save(self.checkpoint_path)
+
+    @contextlib.contextmanager
+    def on_divergence(self, state: LoopState):
+        """A FloatingPointError from ppo_update: say where in a line, keep the logs that show how; re-raise it."""
+        try:
+            yield
+        except FloatingPointError as error:
+            self.diverged(error, state)
+            raise
 
     def progress(self, step: int, recent: float, sps: float, final: bool = False) -> None:
         """One live console line, redrawn at most 4 times a second (every 10 s when not a tty); `final` ends it."""
@@ -876,8 +919,10 @@ class RunOutput:
     def log_scalar(self, tag: str, value: float, step: int) -> None:
         self.events.append((step, time.time(), {tag: value}))
 
-    def log_iteration(self, state: LoopState, lr: float, ent_coef: float, stats: dict, rollout_start, update_start):
+    def log_iteration(self, state: LoopState, lr: float, ent_coef: float, batch: dict, update: UpdateResult):
+        """The progress line, and the iteration's schedules, update diagnostics and timings in TensorBoard."""
         update_end = time.perf_counter()
+        stats = update_stats(batch, update, self.args.clip_coef)
         sps = (state.global_step - self.start_step) / (time.time() - self.start_time)
         recent = float(np.mean(state.recent_returns)) if state.recent_returns else float("nan")
         self.progress(state.global_step, recent, sps)
@@ -885,8 +930,8 @@ class RunOutput:
             "charts/learning_rate": lr,
             "charts/ent_coef": ent_coef,
             "charts/SPS": sps,
-            "perf/rollout_seconds": update_start - rollout_start,  # env steps, acting, episodes, GAE
-            "perf/update_seconds": update_end - update_start,
+            "perf/rollout_seconds": self.timers["update"] - self.timers["rollout"],
+            "perf/update_seconds": update_end - self.timers["update"],
         }
         for key, value in stats.items():
             scalars[f"losses/{key}"] = value
@@ -1162,10 +1207,18 @@ def main() -> None:
                 "(its own Adam); it can still be evaluated with --eval-checkpoint"
             )
         check_env(saved.env, saved.env_kwargs, saved.capture_video)
-        train(saved, resume=(args.resume, state))
+        train_or_exit(saved, resume=(args.resume, state))
     else:
         check_env(args.env, args.env_kwargs, args.capture_video)
-        train(args)
+        train_or_exit(args)
+
+
+def train_or_exit(args: Args, resume: tuple[str, dict] | None = None) -> None:
+    """`train`, and exit code 1 if it diverged: its line on stderr already says where."""
+    try:
+        train(args, resume)
+    except FloatingPointError:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ def discrete_rows(num_envs: int = 8, minibatch: int = 32) -> list[tuple[str, flo
     """CartPole-sized: the defaults' 64x64 tanh networks, 8 envs, minibatches of 32."""
     agent = ppo_discrete.Agent(4, 2)
     obs = np.random.default_rng(0).standard_normal((num_envs, 4)).astype(np.float32)
-    actor = ppo_discrete.as_numpy(agent.actor)
+    actor = ppo_discrete.plain_forward(agent.actor)
     gumbel = -np.log(np.random.default_rng(1).exponential(size=(num_envs, 2)))
 
     def readable_act():
@@ -74,14 +74,14 @@ def continuous_rows(minibatch: int = 64) -> list[tuple[str, float, float]]:
     """Pendulum-sized: the defaults' 256x256 ReLU networks, 1 env, minibatches of 64."""
     agent = ppo_continuous.Agent(3, 1, (256, 256), "relu", -0.5)
     obs = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 3)).astype(np.float32))
-    actor = ppo_continuous.as_function(agent.actor)
+    actor = ppo_continuous.plain_forward(agent.actor)
 
     def readable_act():
         with torch.inference_mode():
             return agent.act(obs).numpy()
 
     with torch.inference_mode():
-        std = agent.actor_logstd.exp()  # once per rollout, as collect_rollout does
+        std = agent.actor_logstd.exp()  # once per rollout, as policy_sampler does
 
     def fast_act():
         with torch.inference_mode():

@@ -275,8 +275,8 @@ def test_optimizer_state_round_trip_carries_on_bit_for_bit(mod, monkeypatch, tmp
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
-def test_continuous_actor_as_function_matches_the_module(activation):
-    """The continuous rollout acts through `as_function(agent.actor)`: the same numbers as the module, to the last
+def test_continuous_plain_forward_matches_the_module(activation):
+    """The continuous rollout acts through `plain_forward(agent.actor)`: the same numbers as the module, to the last
     bit, on the few rows it sees per step and on a batch, before and after the optimizer has moved the parameters."""
     mod = SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1", num_envs=2, activation=activation)
@@ -284,7 +284,7 @@ def test_continuous_actor_as_function_matches_the_module(activation):
     envs = make_envs(mod, args)
     agent = make_agent(mod, envs, args)
     envs.close()
-    actor = mod.as_function(agent.actor)
+    actor = mod.plain_forward(agent.actor)
     obs = torch.randn(256, agent.actor[0].in_features) * 3
     for rows in (1, 4, 256):
         assert torch.equal(actor(obs[:rows]), agent.actor(obs[:rows]))
@@ -296,14 +296,14 @@ def test_continuous_actor_as_function_matches_the_module(activation):
     assert not torch.equal(after, before) and torch.equal(after, agent.actor(obs))
     # a layer it has no plain function for is called as a module
     net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 8), torch.nn.LayerNorm(8), torch.nn.Tanh())
-    assert torch.equal(mod.as_function(net)(obs), net(obs))
+    assert torch.equal(mod.plain_forward(net)(obs), net(obs))
 
 
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
-def test_discrete_actor_as_numpy_matches_the_module(activation):
-    """The discrete rollout acts through `as_numpy(agent.actor)`: the module's numbers up to float32 rounding, on
-    the few rows it sees per step and on a batch, before and after the optimizer has moved the parameters. A
-    layer it has no numpy version for is refused by name."""
+def test_discrete_plain_forward_in_numpy_matches_the_module(activation):
+    """The discrete rollout acts through `plain_forward(agent.actor)`, in numpy: the module's numbers up to float32
+    rounding, on the few rows it sees per step and on a batch, before and after the optimizer has moved the
+    parameters. A layer it has no numpy version for runs as the module, in place."""
     mod = SCRIPTS["discrete"]
     args = make_args(mod, "CartPole-v1", num_envs=2, activation=activation)
     args.hidden_sizes = (64, 32, 16)
@@ -322,14 +322,15 @@ def test_discrete_actor_as_numpy_matches_the_module(activation):
             np.testing.assert_allclose(out, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
         return out
 
-    before = check(mod.as_numpy(agent.actor)).copy()
+    before = check(mod.plain_forward(agent.actor)).copy()
     optimizer = torch.optim.Adam(agent.parameters(), 0.1, eps=1e-5)
     (agent.actor(obs).square().mean() + sum(p.sum() for p in agent.parameters())).backward()
     optimizer.step()
-    assert np.abs(check(mod.as_numpy(agent.actor)) - before).max() > 1e-2
+    assert np.abs(check(mod.plain_forward(agent.actor)) - before).max() > 1e-2
     net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 8), torch.nn.LayerNorm(8), torch.nn.Tanh())
-    with pytest.raises(TypeError, match="LayerNorm"):
-        mod.as_numpy(net)
+    with torch.no_grad():
+        expected = net(obs).numpy()
+    np.testing.assert_allclose(mod.plain_forward(net)(obs.numpy()), expected, rtol=0, atol=1e-5)
 
 
 def test_evaluate_actions_is_the_policy_distributions_log_prob_and_entropy(mod):
@@ -363,8 +364,9 @@ def test_evaluate_actions_is_the_policy_distributions_log_prob_and_entropy(mod):
 
 @pytest.mark.parametrize("norm_obs", [False, True])
 def test_continuous_rollout_actions_are_agent_act_from_the_same_rng_state(norm_obs):
-    """The continuous rollout samples through as_function and mean + std * randn_like(mean): exactly the numbers
-    agent.act (Normal.sample) gives on the stored observations from the same torch RNG state, step by step."""
+    """The continuous rollout samples through policy_sampler (plain_forward, then mean + std * randn_like(mean)):
+    exactly the numbers agent.act (Normal.sample) gives on the stored observations from the same torch RNG state,
+    step by step."""
     mod = SCRIPTS["continuous"]
     args = make_args(mod, "Pendulum-v1", num_envs=3, norm_obs=norm_obs, norm_reward=False, hidden_sizes=(16, 16))
     envs = make_envs(mod, args)
