@@ -42,6 +42,13 @@ CHANGES = {
     "layernorm": ("a LayerNorm after each hidden Linear", "--probe-layernorm"),
     "nonormobs-logstd-1": ("`--no-norm-obs --init-log-std -1` (two changes)", "--no-norm-obs --init-log-std -1"),
     "logstd-1-ent0.01": ("`--init-log-std -1 --ent-coef 0.01` (two changes)", "--init-log-std -1 --ent-coef 0.01"),
+    "nonormrew": (None, "--no-norm-reward"),
+    "nonormobs-nonormrew": ("`--no-norm-obs --no-norm-reward` (two changes)", "--no-norm-obs --no-norm-reward"),
+    "sb3recipe": (
+        "SB3's plain PPO recipe, all of it: no normalization, 64x64 tanh, log-std 0, gamma 0.99, constant lr",
+        "--no-norm-obs --no-norm-reward --hidden-sizes 64 64 --activation tanh --init-log-std 0 --gamma 0.99 "
+        "--no-anneal-lr",
+    ),
 }
 # The contact forces out of the observation, as v4 had them (runs made before the flag registered this env
 # variant under the name <env>-nocfrc; the episodes are the same, byte for byte).
