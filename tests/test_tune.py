@@ -282,7 +282,9 @@ def test_pruned_trial_leaves_nothing(tmp_path):
         "--pruner",
         "threshold:1e9",
     )
-    w.wait_for(r"trial 0 pruned at step [\d,]+: .*; its runs are stopped")  # printed once they are
+    # Printed once they are. Three runs to 12,000 steps on two slots: over a minute on a slow machine whose other
+    # core runs other tests (seen on 2 cores: 92 to 104 s for the whole test alone, and the 60 s default missed).
+    w.wait_for(r"trial 0 pruned at step [\d,]+: .*; its runs are stopped", timeout=240)
     first = [int(p) for p in re.findall(r"trial 0: CartPole-v1 seed \d started \(pid (\d+)\)", w.text())]
     assert len(first) == 3 and not any(alive(p) for p in first)
     assert len(run_dirs(tmp_path)) <= 3  # trial 1's own, at most
