@@ -154,6 +154,8 @@ def train_and_evaluate(opts, key: str, n_envs: int, vec_normalize: dict | None, 
     class RecordEpisodes(BaseCallback):
         """A row per finished episode, from the Monitor's info at the step that ended it; stops at the target."""
 
+        solved_at: int | None = None  # the step whose episode brought R20 to the target
+
         def _on_step(self) -> bool:
             for i, info in enumerate(self.locals["infos"]):
                 if "episode" not in info:
@@ -186,7 +188,6 @@ def train_and_evaluate(opts, key: str, n_envs: int, vec_normalize: dict | None, 
         envs = VecNormalize(envs, **vec_normalize)
     model = PPO(env=envs, seed=opts.seed, device="cpu", verbose=0, **kwargs)
     recorder = RecordEpisodes()
-    recorder.solved_at = None
     start = time.time()
     model.learn(opts.total_timesteps, callback=recorder)
     wall = time.time() - start

@@ -230,3 +230,18 @@ def test_peer_refuses_an_env_the_zoo_lacks_and_a_missing_extra_in_one_line(tmp_p
 def table_rows_text(table: str) -> dict[str, list[str]]:
     rows = [line.strip("|").split(" | ") for line in table.splitlines() if line.startswith("| ")]
     return {cells[0].strip(): [c.strip() for c in cells] for cells in rows[1:]}
+
+
+def test_peer_stops_at_the_episode_that_reaches_the_target(tmp_path):
+    """--target-return, as our scripts read it: the peer's run ends with the first episode whose last 20 returns
+    average the target or more, and its summary line says solved at that episode's step."""
+    require_peers()
+    script = os.path.join(ROOT, "benchmark", "sb3_zoo.py")
+    flags = ["--env", "CartPole-v1", "--total-timesteps", "20000", "--target-return", "30", "--eval-episodes", "1"]
+    out = subprocess.run([sys.executable, script, *flags, "--log-dir", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (csv_path,) = [os.path.join(tmp_path, d, "episodes.csv") for d in os.listdir(tmp_path)]
+    episodes = bench.load_episodes(csv_path)
+    r20 = bench.rolling_mean(episodes["return"], 20)
+    assert r20[-1] >= 30 and (r20[19:-1] < 30).all()
+    assert f"{episodes['global_step'][-1]:,.0f} steps" in out.stdout and "solved" in out.stdout
