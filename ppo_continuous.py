@@ -872,7 +872,8 @@ def stop_on_signal():
 
 
 class RunOutput:
-    """What a run writes but its checkpoint: TensorBoard events, episodes.csv, the progress line (resumed: appended)."""
+    """What a run writes and keeps: TensorBoard events, episodes.csv and the progress line (resumed: appended), the
+    evaluations and the checkpoints, which `checkpoint(path)`, the run's own save, writes."""
 
     def __init__(self, args: Args, resume: tuple[str, dict] | None, state: LoopState, checkpoint):
         self.args, self.eval_seed = args, args.seed + 10_000  # evaluation episodes the training never saw
