@@ -49,6 +49,11 @@ CHANGES = {
         "--no-norm-obs --no-norm-reward --hidden-sizes 64 64 --activation tanh --init-log-std 0 --gamma 0.99 "
         "--no-anneal-lr",
     ),
+    "sb3recipe-vf1": (
+        "SB3's plain recipe, and its value weight (its value loss has no 0.5: `--vf-coef 1.0`)",
+        "--no-norm-obs --no-norm-reward --hidden-sizes 64 64 --activation tanh --init-log-std 0 --gamma 0.99 "
+        "--no-anneal-lr --vf-coef 1.0",
+    ),
 }
 # The contact forces out of the observation, as v4 had them (runs made before the flag registered this env
 # variant under the name <env>-nocfrc; the episodes are the same, byte for byte).
