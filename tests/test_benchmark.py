@@ -155,14 +155,15 @@ def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
 
 def test_throughput_py_end_to_end_on_the_tiny_preset(tmp_path):
     """benchmark/throughput.py on its tiny preset: the table, and the JSON in --out, with floors and a training run
-    that make sense together (acting costs time beside stepping the env; the training run's time splits into
-    rollout and update; the combined floor is the harmonic sum of the rollout and update floors)."""
+    that make sense together (the training run's time splits into rollout and update; the combined floor is the
+    harmonic sum of the rollout and update floors). No floor is compared with another: on a loaded machine (CI runs
+    the suite in parallel) one repetition of a timing says nothing about their order."""
     flags = ["--preset", "tiny", "--repeats", "1", "--train-steps", "1024", "--out", str(tmp_path / "out")]
     out = run_bench("benchmark/throughput.py", *flags, tmp=str(tmp_path))
     assert os.listdir(tmp_path / "out") == ["tiny.json"]
     result = json.loads((tmp_path / "out" / "tiny.json").read_text())
     assert len(result["per_repetition"]) == 1 and "time_to_solve_s" not in result
-    assert result["env_floor_sps"] > result["rollout_floor_sps"] > 0 and result["update_floor_sps"] > 0
+    assert result["env_floor_sps"] > 0 and result["rollout_floor_sps"] > 0 and result["update_floor_sps"] > 0
     combined = 1 / (1 / result["rollout_floor_sps"] + 1 / result["update_floor_sps"])
     assert result["combined_floor_sps"] == pytest.approx(combined)
     assert result["training_sps"] > 0 and 0 < result["rollout_fraction"] < 1 and result["peak_rss_mb"] > 50
