@@ -23,11 +23,13 @@ and the plots are written to `benchmark/results/<suite>/` (`--results DIR`: to `
 
 import argparse
 import concurrent.futures
+import contextlib
 import json
 import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -43,49 +45,82 @@ RESULTS = os.path.join(ROOT, "benchmark", "results")
 # Each run ends with this many episodes of its deterministic policy (the mean action, or the argmax), on env seeds
 # seed + 10,000 + i that training never saw, observation statistics frozen: the second score of every table.
 EVAL_EPISODES = 10
+RUN_DIR_PREFIX = "ppo_bench_"  # each run's temporary directory: <tmp>/ppo_bench_<this process's pid>_*
 EVAL_LINE = re.compile(r"^eval: (\d+) episodes, return (\S+) \+- (\S+)$", re.M)  # what the scripts print
 
 
-def run_one(exp: Experiment, seed: int, out_dir: str) -> dict:
-    """One training run in a subprocess; its CSV and a small JSON record land in `out_dir/episodes/`."""
+def run_command(exp: Experiment, seed: int) -> list[str]:
+    """The run as a user would type it; run_one adds `--log-dir`, a temporary directory."""
+    command = ["python", exp.script, "--env", exp.env, "--seed", str(seed), "--exp-name", exp.name]
+    return [*command, "--eval-episodes", str(EVAL_EPISODES), *exp.flags]
+
+
+def run_one(exp: Experiment, seed: int, out_dir: str, tick=None) -> dict:
+    """One training run in a subprocess; its CSV and a small JSON record land in `out_dir/episodes/`. `tick`: see
+    `execute`."""
     stem = os.path.join(out_dir, "episodes", f"{exp.name}__{seed}")
-    log_dir = tempfile.mkdtemp(prefix="ppo_bench_")
-    cmd = [
-        sys.executable,
-        exp.script,
-        "--env",
-        exp.env,
-        "--seed",
-        str(seed),
-        "--exp-name",
-        exp.name,
-        "--log-dir",
-        log_dir,
-        "--eval-episodes",
-        str(EVAL_EPISODES),
-        *exp.flags,
-    ]
+    log_dir = tempfile.mkdtemp(prefix=f"{RUN_DIR_PREFIX}{os.getpid()}_")
+    command = run_command(exp, seed)
     start = time.time()
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    wall = time.time() - start
-    if proc.returncode != 0:
+    try:
+        returncode, stdout, stderr = execute([sys.executable, *command[1:], "--log-dir", log_dir], tick)
+    except BaseException:
         shutil.rmtree(log_dir, ignore_errors=True)
-        raise RuntimeError(f"{exp.name} seed {seed} failed:\n{proc.stderr[-2000:]}")
+        raise
+    wall = time.time() - start
+    if returncode != 0:
+        shutil.rmtree(log_dir, ignore_errors=True)
+        raise RuntimeError(f"{exp.name} seed {seed} failed:\n{stderr[-2000:]}")
     (run_dir,) = [os.path.join(log_dir, d) for d in os.listdir(log_dir)]
     os.makedirs(os.path.dirname(stem), exist_ok=True)
     shutil.copyfile(os.path.join(run_dir, "episodes.csv"), stem + ".csv.tmp")
     os.replace(stem + ".csv.tmp", stem + ".csv")
     shutil.rmtree(log_dir, ignore_errors=True)
-    record = {"command": " ".join(["python", *cmd[1:6], *cmd[8:]]), "wall_s": wall, "summary": proc.stdout.strip()}
-    evaluation = EVAL_LINE.search(proc.stdout)
+    record = {"command": " ".join(command), "wall_s": wall, "summary": stdout.strip()}
+    evaluation = EVAL_LINE.search(stdout)
     if evaluation is None:
-        raise RuntimeError(f"{exp.name} seed {seed} printed no evaluation line:\n{proc.stdout[-2000:]}")
+        raise RuntimeError(f"{exp.name} seed {seed} printed no evaluation line:\n{stdout[-2000:]}")
     episodes, mean, std = evaluation.groups()
     record["eval"] = {"episodes": int(episodes), "mean": float(mean), "std": float(std)}
     with open(stem + ".json.tmp", "w") as f:
         json.dump(record, f, indent=1)
     os.replace(stem + ".json.tmp", stem + ".json")  # written last: its presence marks the run as finished
     return record
+
+
+def execute(cmd: list[str], tick=None) -> tuple[int, str, str]:
+    """A run to its end, its output captured. With `tick` (a storage worker's heartbeat and signals, spread.py),
+    called every second: it may stop the run by raising. The run then has a session of its own, so that a Ctrl-C
+    reaches only the worker, and dies with it, even by SIGKILL; stopped, it is killed with all it started."""
+    if tick is None:
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        return proc.returncode, proc.stdout, proc.stderr
+    from tuning.common import run_env
+    from tuning.process import die_with_parent
+
+    pipe = subprocess.PIPE
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        stdout=pipe,
+        stderr=pipe,
+        text=True,
+        env=run_env(),  # without the database's password
+        start_new_session=True,
+        preexec_fn=die_with_parent(os.getpid()),
+    )
+    try:
+        while True:
+            try:
+                stdout, stderr = proc.communicate(timeout=1)
+                return proc.returncode, stdout, stderr
+            except subprocess.TimeoutExpired:
+                tick()
+    except BaseException:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
 
 
 def load_episodes(path: str) -> dict[str, np.ndarray]:
@@ -460,7 +495,16 @@ def main() -> None:
     parser.add_argument("--results", default=RESULTS, help="folder of the suites' results (default: benchmark/results)")
     parser.add_argument("--grid", action="store_true", help=f"only draw {GRID_FILE}: the defaults' curves, all envs")
     parser.add_argument("--readme", action="store_true", help="only rewrite README.md's results table from the runs")
+    storage = "spread the suite over machines: a database URL (password from $PGPASSWORD) or a journal file"
+    parser.add_argument("--storage", default=None, help=storage + " (benchmark/spread.py)")
+    beat = "with a database: seconds between heartbeats; a run silent for twice that goes to another worker"
+    parser.add_argument("--heartbeat", type=int, default=60, help=beat + " (default 60)")
+    parser.add_argument("--study", default=None, help="with --storage: the suite's name there (default: suite-SUITE)")
     opts = parser.parse_args()
+    if opts.workers < 1 or opts.heartbeat < 1:
+        parser.error("--workers and --heartbeat must be >= 1")
+    if opts.storage is not None and opts.suite is None:
+        parser.error("--storage needs --suite")
     if opts.grid:
         print("plot:", os.path.relpath(plot_defaults_grid(opts.results), ROOT))
         return
@@ -471,12 +515,15 @@ def main() -> None:
         parser.error("the following arguments are required: --suite (or --grid)")
 
     exps = [e for e in suite(opts.suite, opts.seeds) if opts.only is None or opts.only in e.name]
+    if not exps:
+        parser.error(f"no experiment of suite {opts.suite!r} has {opts.only!r} in its name")
     out_dir = os.path.join(opts.results, opts.suite)
     os.makedirs(os.path.join(out_dir, "episodes"), exist_ok=True)
     # Seed by seed across experiments, so a suite stopped early has the first seeds of every experiment.
     jobs = [(e, e.first_seed + i) for i in range(max(e.seeds for e in exps)) for e in exps if i < e.seeds]
     todo = [(e, s) for e, s in jobs if not os.path.exists(os.path.join(out_dir, "episodes", f"{e.name}__{s}.json"))]
-    if not opts.aggregate_only and todo:
+    unfinished = run_spread(opts, jobs, out_dir) if opts.storage else []
+    if not opts.storage and not opts.aggregate_only and todo:
         print(f"{len(jobs)} runs in suite {opts.suite!r}, {len(jobs) - len(todo)} already done, {len(todo)} to run")
         start, done = time.time(), 0
         with concurrent.futures.ThreadPoolExecutor(opts.workers) as pool:
@@ -494,6 +541,10 @@ def main() -> None:
                 )
     summary = aggregate(suite(opts.suite, opts.seeds), out_dir)  # every finished run, whatever --only says
     command = "python benchmark/run.py " + " ".join(sys.argv[1:])
+    if opts.storage:  # a password in the URL is not written into results.md
+        import spread
+
+        command = command.replace(opts.storage, spread.storage_label(opts.storage))
     with open(os.path.join(out_dir, "results.md"), "w") as f:
         f.write(markdown(summary, opts.suite, command))
     with open(os.path.join(out_dir, "results.json"), "w") as f:
@@ -506,6 +557,30 @@ def main() -> None:
     print(open(os.path.join(out_dir, "results.md")).read())
     for p in plots:
         print("plot:", os.path.relpath(p, ROOT))
+    if unfinished and not opts.aggregate_only:  # the suite ended, but some runs failed: see their trials' `error`
+        sys.exit(f"run.py: {len(unfinished)} runs of the suite have no result: {', '.join(unfinished)}")
+
+
+def run_spread(opts: argparse.Namespace, jobs: list[tuple[Experiment, int]], out_dir: str) -> list[str]:
+    """--storage: this machine's share of the suite (benchmark/spread.py), then every finished run's files from
+    the storage into `out_dir/episodes/`; with --aggregate-only, only the files. Returns the runs with none."""
+    import spread
+    from tuning.process import remove_dead_run_dirs
+
+    runs = {f"{e.name}__{s}": (e, s) for e, s in jobs}
+    commands = {stem: " ".join(run_command(e, s)) for stem, (e, s) in runs.items()}
+    config = spread.configuration(opts.suite, opts.study or f"suite-{opts.suite}", commands)
+    storage = spread.connect(opts.storage, opts.heartbeat)
+
+    def run(stem: str, tick) -> tuple[dict, str]:
+        exp, seed = runs[stem]
+        return run_one(exp, seed, out_dir, tick), os.path.join(out_dir, "episodes", f"{stem}.csv")
+
+    label = spread.storage_label(opts.storage)
+    if not opts.aggregate_only:
+        remove_dead_run_dirs(RUN_DIR_PREFIX)  # those of this machine's workers that were killed
+        spread.share(storage, label, config, run, opts.workers, opts.heartbeat)
+    return spread.gather(storage, label, config, out_dir)
 
 
 if __name__ == "__main__":

@@ -5,20 +5,17 @@ processes, a study left without its configuration, bad input. Tiny CartPole budg
 import glob
 import os
 import re
-import secrets
 import shlex
-import shutil
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from types import SimpleNamespace
 
 import pytest
 
-from conftest import ROOT, missing, require_module
+from conftest import ROOT, Worker, require_module
 
 try:
     import optuna
@@ -56,47 +53,6 @@ DROPPED = (
     "trial {} was failed by another worker while this one's heartbeat had stopped (paused, stalled or cut off "
     "from the database); its result is dropped"
 )
-
-
-class Worker:
-    """One `tune.py` process, its stdout and stderr in a file that the test reads while it runs."""
-
-    def __init__(self, tmp_path, name: str, *args: str, env: dict | None = None, prelude: str | None = None):
-        self.log = tmp_path / f"{name}.log"
-        # prelude: Python run in the worker's process first (to inject a fault), then tune.py as __main__
-        then = "sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
-        start = ["-c", f"import runpy, sys\n{prelude}\n{then}"]
-        with open(self.log, "w") as out:
-            self.proc = subprocess.Popen(
-                [sys.executable, *(start if prelude else []), TUNE, *args],
-                cwd=ROOT,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                env={**os.environ, "TMPDIR": str(tmp_path), **(env or {})},
-            )
-
-    def text(self) -> str:
-        return self.log.read_text()
-
-    def wait_for(self, pattern: str, timeout: float = 60) -> re.Match:
-        deadline = time.time() + timeout
-        while time.time() < deadline:
-            match = re.search(pattern, self.text())
-            if match:
-                return match
-            assert self.proc.poll() is None, f"worker ended before {pattern!r}:\n{self.text()}"
-            time.sleep(0.1)
-        raise AssertionError(f"no {pattern!r} after {timeout} s:\n{self.text()}")
-
-    def finish(self, timeout: float = 120) -> str:
-        assert self.proc.wait(timeout) == 0, self.text()
-        return self.text()
-
-    def started_trials(self) -> list[int]:
-        return [int(n) for n in re.findall(r"^trial (\d+) started", self.text(), re.M)]
-
-    def run_pids(self) -> list[int]:
-        return [int(p) for p in re.findall(r"started \(pid (\d+)\)", self.text())]
 
 
 def alive(pid: int) -> bool:
@@ -303,79 +259,6 @@ def test_pruned_trial_leaves_nothing(tmp_path):
 
 
 # %% PostgreSQL
-
-
-def pg_binaries() -> str | None:
-    found = shutil.which("pg_ctl")  # often a link into /usr/lib/postgresql/<version>/bin
-    for d in [
-        os.path.dirname(os.path.realpath(found)) if found else "",
-        *sorted(glob.glob("/usr/lib/postgresql/*/bin")),
-    ]:
-        if all(os.path.exists(os.path.join(d, b)) for b in ("initdb", "pg_ctl", "postgres")):
-            return d
-    return None
-
-
-@pytest.fixture(scope="module")
-def postgres():
-    """A PostgreSQL server of our own: initdb into a temporary directory as an unprivileged user (`postgres` when
-    the tests run as root), on 127.0.0.1 and a free port, a role with a password (scram-sha-256) and a database;
-    stopped and removed at the end."""
-    psycopg = require_module("psycopg")
-    bindir = pg_binaries()
-    if bindir is None:
-        missing("PostgreSQL server binaries (initdb, pg_ctl, postgres) not found; .ci/run installs them")
-    as_user = []
-    if os.geteuid() == 0:
-        import pwd
-
-        try:
-            user = pwd.getpwnam("postgres")
-        except KeyError:
-            missing("running as root, and there is no `postgres` user to run the server as")
-        as_user = ["runuser", "-u", "postgres", "--"]
-    base = tempfile.mkdtemp(prefix="tune_pg_")  # not under pytest's tmp_path: that is private to root
-    if as_user:
-        os.chown(base, user.pw_uid, user.pw_gid)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    data = os.path.join(base, "data")
-
-    def pg(name, *args):
-        command = [*as_user, os.path.join(bindir, name), *args]
-        return subprocess.run(command, check=True, capture_output=True, text=True, cwd=base)
-
-    pg("initdb", "-D", data, "-U", "admin", "--auth-local=trust", "--auth-host=scram-sha-256")
-
-    def start():
-        options = f"-c listen_addresses=127.0.0.1 -p {port} -k {base}"
-        return pg("pg_ctl", "-D", data, "-l", os.path.join(base, "log"), "-w", "-o", options, "start")
-
-    start()
-    password = "tune-" + secrets.token_hex(8)
-    try:
-        with psycopg.connect(host=base, port=port, user="admin", dbname="postgres", autocommit=True) as conn:
-            conn.execute(f"CREATE ROLE tuner LOGIN PASSWORD '{password}'")
-            conn.execute("CREATE DATABASE optuna OWNER tuner")
-
-        def dump() -> str:
-            """Every row of every table of the database, as text."""
-            with psycopg.connect(host=base, port=port, user="admin", dbname="optuna") as conn:
-                tables = conn.execute("SELECT tablename FROM pg_tables WHERE schemaname = 'public'").fetchall()
-                return "\n".join(f"{t}: {conn.execute(f'SELECT * FROM {t}').fetchall()}" for (t,) in tables)
-
-        yield {
-            "url": f"postgresql+psycopg://tuner:{password}@127.0.0.1:{port}/optuna",
-            "bare": f"postgresql+psycopg://tuner@127.0.0.1:{port}/optuna",
-            "password": password,
-            "dump": dump,
-            "start": start,
-            "stop": lambda: pg("pg_ctl", "-D", data, "-w", "stop", "-m", "fast"),
-        }
-    finally:
-        pg("pg_ctl", "-D", data, "stop", "-m", "immediate")
-        shutil.rmtree(base, ignore_errors=True)
 
 
 def check_no_password(postgres: dict, *texts: str) -> None:

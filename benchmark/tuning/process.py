@@ -57,10 +57,11 @@ def die_with_parent(parent: int):
     return set_signal
 
 
-def remove_dead_run_dirs() -> None:
-    """Temporary run directories left by workers of this machine that were killed (their runs died with them)."""
-    for path in glob.glob(os.path.join(tempfile.gettempdir(), f"{TMP_PREFIX}*_*")):
-        pid = os.path.basename(path)[len(TMP_PREFIX) :].split("_")[0]
+def remove_dead_run_dirs(prefix: str = TMP_PREFIX) -> None:
+    """Temporary run directories left by workers of this machine that were killed (their runs died with them):
+    `<tmp>/<prefix><the worker's pid>_*` (benchmark/run.py's workers have their own prefix)."""
+    for path in glob.glob(os.path.join(tempfile.gettempdir(), f"{prefix}*_*")):
+        pid = os.path.basename(path)[len(prefix) :].split("_")[0]
         if pid.isdigit() and not alive(int(pid), None):
             shutil.rmtree(path, ignore_errors=True)
 
