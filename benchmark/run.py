@@ -490,7 +490,7 @@ def main() -> None:
     parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "peers", "beyond", "tiny"])
     parser.add_argument("--seeds", type=int, default=None, help="seeds per experiment (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (each run uses one torch thread)")
-    parser.add_argument("--only", default=None, help="run only experiments whose name contains this")
+    parser.add_argument("--only", nargs="+", default=None, help="run only experiments whose name contains one of these")
     parser.add_argument("--aggregate-only", action="store_true", help="skip running; rebuild tables and plots")
     parser.add_argument("--results", default=RESULTS, help="folder of the suites' results (default: benchmark/results)")
     parser.add_argument("--grid", action="store_true", help=f"only draw {GRID_FILE}: the defaults' curves, all envs")
@@ -514,9 +514,9 @@ def main() -> None:
     if opts.suite is None:
         parser.error("the following arguments are required: --suite (or --grid)")
 
-    exps = [e for e in suite(opts.suite, opts.seeds) if opts.only is None or opts.only in e.name]
+    exps = [e for e in suite(opts.suite, opts.seeds) if opts.only is None or any(o in e.name for o in opts.only)]
     if not exps:
-        parser.error(f"no experiment of suite {opts.suite!r} has {opts.only!r} in its name")
+        parser.error(f"no experiment of suite {opts.suite!r} has {' or '.join(opts.only)} in its name")
     out_dir = os.path.join(opts.results, opts.suite)
     os.makedirs(os.path.join(out_dir, "episodes"), exist_ok=True)
     # Seed by seed across experiments, so a suite stopped early has the first seeds of every experiment.

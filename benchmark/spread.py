@@ -6,9 +6,10 @@ any machines at any time, each take the next run that no one has.
     python benchmark/run.py --suite defaults --storage postgresql+psycopg://user@dbhost/db --aggregate-only
 
 A run's way through the storage (Optuna's, opened as the tuner opens it: tuning/studies.py):
-- made:     the first worker creates the study (`--study`, by default `suite-<name>`), enqueues a trial per run, its parameter `run` the
-            run's name (`<experiment>__<seed>`), and stores the suite's configuration last: each run's command and
-            a hash of each script. A worker whose configuration differs is refused in a line.
+- made:     the first worker creates the study (`--study`, by default `suite-<name>`), enqueues a trial per run
+            (its parameter `run`: the run's name, `<experiment>__<seed>`), and stores the suite's configuration
+            last: each run's command and a hash of each script. A worker whose configuration differs is refused
+            in a line.
 - taken:    `study.ask()` pops a waiting trial, atomically in the storage; while the run goes, its worker records
             the trial's heartbeat (a database), or its pid stands for it (a journal, one machine).
 - finished: the run's record and its episodes.csv (zlib, base64, in pieces that any database's TEXT column holds)
@@ -41,6 +42,7 @@ SCRIPTS = ("ppo_discrete.py", "ppo_continuous.py", "benchmark/sb3_zoo.py")  # wh
 OUTAGE_POLL_S = 1.0  # while the database is unreachable, a try every second
 OUTAGE_LIMIT_S = 600.0  # ... and after 10 minutes the worker stops (its runs go to others, through the heartbeat)
 IDLE_POLL_S = 2.0  # nothing waiting, runs going elsewhere: how often to look again (one of them may come back)
+WAIT = "wait"  # what SuiteWorker.take returns while no run waits but some run elsewhere
 
 
 def fail(message: str, code: int = 2):
@@ -186,7 +188,6 @@ class SuiteWorker:
         self.choices = sorted(study.user_attrs["config"]["runs"])
         self.signal: int | None = None  # SIGINT or SIGTERM, once one came
         self.errors: list[BaseException] = []  # what ended a slot other than the suite's end or a signal
-        self.failed: list[str] = []  # runs whose script failed on this worker
         self.lock = threading.Lock()
         self.outage_since: float | None = None
 
@@ -203,7 +204,11 @@ class SuiteWorker:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         if self.signal is not None:
-            say(f"stopped by {signal.Signals(self.signal).name}; its runs went back to the suite")
+            name = signal.Signals(self.signal).name
+            if self.errors:  # the database was unreachable: the runs' trials are failed by the heartbeat instead
+                say(f"stopped by {name}, the database unreachable; its runs go back once their heartbeat is old")
+            else:
+                say(f"stopped by {name}; its runs went back to the suite")
             return 128 + self.signal
         if self.errors:
             raise self.errors[0]
@@ -222,7 +227,7 @@ class SuiteWorker:
                 taken = self.call(self.take)
                 if taken is None:
                     return
-                if taken == "wait":
+                if taken == WAIT:
                     time.sleep(IDLE_POLL_S)
                     continue
                 self.execute(*taken)
@@ -230,11 +235,11 @@ class SuiteWorker:
             self.errors.append(e)
 
     def take(self):
-        """The next waiting run as (trial, its run's name); "wait" while none waits but some run elsewhere (a dead
+        """The next waiting run as (trial, its run's name); WAIT while none waits but some run elsewhere (a dead
         worker's may come back); None once the suite has no run waiting or running."""
         reap_dead_workers(self.study, self.storage, self.me)  # a dead worker's runs: failed and queued again
         if not self.study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-            return "wait" if self.study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)) else None
+            return WAIT if self.study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)) else None
         trial = self.study.ask()
         if self.database:  # at once, or a run whose worker dies now goes unseen
             self.storage.record_heartbeat(trial._trial_id)
@@ -242,7 +247,7 @@ class SuiteWorker:
         if stem is None:  # another worker took the last waiting run since the count: ask() made an empty trial
             trial.set_user_attr("empty", True)
             self.study.tell(trial, state=TrialState.FAIL)
-            return "wait"
+            return WAIT
         trial.suggest_categorical(PARAM, self.choices)  # a parameter, so that tuning.studies.retry queues it again
         trial.set_user_attr("worker", self.me)
         attrs = self.storage.get_trial(trial._trial_id).user_attrs
@@ -250,7 +255,7 @@ class SuiteWorker:
             trial.set_user_attr("finished_before", True)  # a late worker stored it after all (see store)
             self.study.tell(trial, state=TrialState.FAIL)
             say(f"{stem} (trial {trial.number}): already finished by a worker the heartbeat had given up on; skipped")
-            return "wait"
+            return WAIT
         return trial, stem
 
     def execute(self, trial, stem: str) -> None:
@@ -328,9 +333,10 @@ class SuiteWorker:
     def fail_run(self, trial, stem: str, error: str) -> None:
         trial.set_user_attr("error", error[-4000:])
         self.study.tell(trial, state=TrialState.FAIL)
-        self.failed.append(stem)
-        lines = [line for line in error.splitlines() if line.strip()]
-        say(f"{stem} (trial {trial.number}) failed: {lines[-1] if lines else error}")
+        lines = [line.strip(" │╭╮╰╯─") for line in error.splitlines()]  # tyro draws a box around its errors
+        lines = [line for line in lines if line]
+        said = [line for line in lines if "error" in line.lower() or "unrecognized" in line.lower()] or lines or [""]
+        say(f"{stem} (trial {trial.number}) failed: {said[-1]}; its trial keeps the output")
 
     def call(self, step):
         """A storage step, tried again every OUTAGE_POLL_S while the database is unreachable."""
@@ -341,6 +347,8 @@ class SuiteWorker:
                 if not (self.database and outage(e)):
                     raise
                 self.unreachable(e)
+                if self.signal is not None:  # stopped meanwhile: the heartbeat will give the runs back
+                    raise Stopped from e
                 time.sleep(OUTAGE_POLL_S)
                 continue
             self.reachable()

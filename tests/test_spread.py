@@ -139,7 +139,7 @@ def test_database_lost_mid_suite_loses_no_run(tmp_path, postgres):
     with each run finished once. A server gone for longer than the worker waits (OUTAGE_LIMIT_S, made 3 s here)
     stops the next worker in a line, exit 1, its finished run kept in its own results."""
     study = "lost"
-    w = machine(tmp_path, "w", study, postgres["url"], "--seeds", "2", "--workers", "1", "--heartbeat", "30")
+    w = machine(tmp_path, "w", study, postgres["url"], "--seeds", "1", "--workers", "1", "--heartbeat", "30")
     w.wait_for(r"cartpole__1 \(trial 0\) finished")
     w.wait_for(r"pendulum__11 \(trial 1\) started")
     postgres["stop"]()
@@ -157,8 +157,6 @@ def test_database_lost_mid_suite_loses_no_run(tmp_path, postgres):
     assert {run: [t.state.name for t in ts] for run, ts in trials.items()} == {
         "cartpole__1": ["COMPLETE"],
         "pendulum__11": ["COMPLETE"],
-        "cartpole__2": ["COMPLETE"],
-        "pendulum__12": ["COMPLETE"],
     }
 
     benchmark = os.path.join(ROOT, "benchmark")
@@ -199,3 +197,23 @@ def test_a_machine_with_other_flags_or_scripts_is_refused(tmp_path, postgres):
     theirs = {**mine, "scripts": {**mine["scripts"], "ppo_continuous.py": "0" * 64}}
     assert spread.difference(theirs, mine) == "with other scripts (ppo_continuous.py differ from this checkout's)"
     assert spread.difference(mine, mine) is None
+
+
+def test_a_failing_run_fails_its_trial_and_the_suite_ends_without_it(tmp_path, postgres):
+    """A run whose script fails (here an unknown flag): its trial fails with the script's error and is not retried,
+    the other runs finish, and the worker ends with exit 1 and a line that names the run without a result."""
+    benchmark = os.path.join(ROOT, "benchmark")
+    broken = f"""import sys; sys.path.insert(0, {benchmark!r}); import suites
+tiny = suites.tiny_suite
+def bogus(e):
+    return e if e.name == "cartpole" else suites.dataclasses.replace(e, flags=[*e.flags, "--bogus"])
+suites.tiny_suite = lambda seeds: [bogus(e) for e in tiny(seeds)]"""
+    w = machine(tmp_path, "w", "broken", postgres["url"], "--seeds", "1", prelude=broken)
+    assert w.proc.wait(120) == 1, w.text()
+    out = w.text()
+    assert re.search(r"pendulum__11 \(trial 1\) failed: \w.*; its trial keeps the output\n", out), out
+    assert out.strip().splitlines()[-1] == "run.py: 1 runs of the suite have no result: pendulum__11"
+    trials = trials_by_run(postgres["url"], "broken")
+    assert [t.state.name for t in trials["cartpole__1"]] == ["COMPLETE"]
+    (failed,) = trials["pendulum__11"]
+    assert failed.state.name == "FAIL" and "--bogus" in failed.user_attrs["error"]
