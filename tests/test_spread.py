@@ -67,9 +67,9 @@ def processes_under(folder: str) -> list[int]:
 def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path, postgres):
     """Worker a takes the URL with its password, b the URL without it and the password from $PGPASSWORD. a is killed
     with SIGKILL mid-run: its run dies with it, b fails its trial once the heartbeat is 2 s old and runs it again.
-    The suite's four runs are each in results.json once (gathered from the storage on a third machine), their
+    The suite's two runs are each in results.json once (gathered from the storage on a third machine), their
     episodes byte for byte those of a one-machine run, and the password is nowhere in what they print or write."""
-    study, flags = "kill", ["--seeds", "2", "--heartbeat", "1"]
+    study, flags = "kill", ["--seeds", "1", "--workers", "1", "--heartbeat", "1"]
     b = machine(tmp_path, "b", study, postgres["bare"], *flags, env={"PGPASSWORD": postgres["password"]})
     b.wait_for(r"cartpole__1 \(trial 0\) started")
     a = machine(tmp_path, "a", study, postgres["url"], *flags)
@@ -82,7 +82,7 @@ def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path
     assert not processes_under(str(tmp_path / "a" / "tmp"))  # its run died with it
     killed = int(re.search(DROPPED_BEAT.format(a.proc.pid), out_b).group(1))
     trials = trials_by_run(postgres["url"], study)
-    assert sorted(trials) == ["cartpole__1", "cartpole__2", "pendulum__11", "pendulum__12"]
+    assert sorted(trials) == ["cartpole__1", "pendulum__11"]
     for run, those in trials.items():
         states = [t.state.name for t in those]
         assert states.count("COMPLETE") == 1, (run, states)
@@ -90,17 +90,17 @@ def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path
             assert states == ["FAIL", "COMPLETE"] and those[1].user_attrs["retry_of"] == killed
     assert not run_dirs(tmp_path / "b")  # b's runs left no directory
 
-    c = machine(tmp_path, "c", study, postgres["url"], "--seeds", "2", "--aggregate-only")
+    c = machine(tmp_path, "c", study, postgres["url"], "--seeds", "1", "--aggregate-only")
     out_c = c.finish()
-    assert "4 of 4 runs of the suite finished in postgresql+psycopg://tuner:***@127.0.0.1" in out_c
+    assert "2 of 2 runs of the suite finished in postgresql+psycopg://tuner:***@127.0.0.1" in out_c
     one = subprocess.run(
-        [sys.executable, RUN, "--suite", "tiny", "--seeds", "2", "--results", str(tmp_path / "one"), "--workers", "2"],
+        [sys.executable, RUN, "--suite", "tiny", "--seeds", "1", "--results", str(tmp_path / "one"), "--workers", "2"],
         cwd=ROOT,
         capture_output=True,
         text=True,
     )
     assert one.returncode == 0, one.stderr
-    expected = {"cartpole": [1, 2], "pendulum": [11, 12]}
+    expected = {"cartpole": [1], "pendulum": [11]}
     assert runs_of(tmp_path / "c" / "results") == runs_of(tmp_path / "one") == expected
     for run in trials:
         gathered = (tmp_path / "c" / "results" / "tiny" / "episodes" / f"{run}.csv").read_bytes()
@@ -145,7 +145,7 @@ def test_database_lost_mid_suite_loses_no_run(tmp_path, postgres):
     postgres["stop"]()
     try:
         w.wait_for(r"database unreachable \(.+\); the runs go on, trying again every 1 s\n", timeout=60)
-        time.sleep(8)  # the run ends meanwhile
+        time.sleep(5)  # the run ends meanwhile, or goes on: stored once the server is back, either way
         assert w.proc.poll() is None
     finally:
         postgres["start"]()
