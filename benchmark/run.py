@@ -542,9 +542,9 @@ def main() -> None:
     summary = aggregate(suite(opts.suite, opts.seeds), out_dir)  # every finished run, whatever --only says
     command = "python benchmark/run.py " + " ".join(sys.argv[1:])
     if opts.storage:  # a password in the URL is not written into results.md
-        import spread
+        from tuning.studies import storage_label
 
-        command = command.replace(opts.storage, spread.storage_label(opts.storage))
+        command = command.replace(opts.storage, storage_label(opts.storage))
     with open(os.path.join(out_dir, "results.md"), "w") as f:
         f.write(markdown(summary, opts.suite, command))
     with open(os.path.join(out_dir, "results.json"), "w") as f:
@@ -566,6 +566,7 @@ def run_spread(opts: argparse.Namespace, jobs: list[tuple[Experiment, int]], out
     the storage into `out_dir/episodes/`; with --aggregate-only, only the files. Returns the runs with none."""
     import spread
     from tuning.process import remove_dead_run_dirs
+    from tuning.studies import storage_label
 
     runs = {f"{e.name}__{s}": (e, s) for e, s in jobs}
     commands = {stem: " ".join(run_command(e, s)) for stem, (e, s) in runs.items()}
@@ -576,7 +577,7 @@ def run_spread(opts: argparse.Namespace, jobs: list[tuple[Experiment, int]], out
         exp, seed = runs[stem]
         return run_one(exp, seed, out_dir, tick), os.path.join(out_dir, "episodes", f"{stem}.csv")
 
-    label = spread.storage_label(opts.storage)
+    label = storage_label(opts.storage)
     if not opts.aggregate_only:
         remove_dead_run_dirs(RUN_DIR_PREFIX)  # those of this machine's workers that were killed
         spread.share(storage, label, config, run, opts.workers, opts.heartbeat)

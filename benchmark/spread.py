@@ -30,11 +30,11 @@ import signal
 import sys
 import threading
 import time
-import warnings
 import zlib
 
-from tuning.common import ROOT, SECRETS, TrialState, mask, optuna, say
-from tuning.studies import CONFIG_WAIT_S, open_storage, outage, reap_dead_workers, retry, storage_label, worker_identity
+from tuning import studies
+from tuning.common import ROOT, TrialState, mask, optuna, say
+from tuning.studies import CONFIG_WAIT_S, outage, reap_dead_workers, retry, worker_identity
 
 PARAM = "run"  # the trial parameter that names its run
 PIECE = 60_000  # characters per user attribute: MySQL's TEXT holds 65,535 bytes (PostgreSQL's, a gigabyte)
@@ -67,24 +67,8 @@ class DatabaseLost(Exception):
 
 
 def connect(spec: str, heartbeat: int):
-    """The tuner's storage: a database URL (its password, from the URL or $PGPASSWORD, masked in every line) or a
-    journal file."""
-    if "://" in spec:
-        from sqlalchemy.engine import make_url
-
-        try:
-            password = make_url(spec).password
-        except Exception:
-            fail("--storage is neither a database URL (dialect+driver://user@host/database) nor a file path")
-        SECRETS.update(p for p in (password, os.environ.get("PGPASSWORD")) if p)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
-    try:
-        return open_storage(spec, heartbeat)
-    except Exception as e:
-        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        fail(f"cannot open storage {storage_label(spec)}: {text}")
+    """The tuner's storage (tuning.studies.connect), its errors in run.py's words."""
+    return studies.connect(spec, heartbeat, error=fail)
 
 
 def configuration(suite_name: str, study: str, commands: dict[str, str]) -> dict:

@@ -116,7 +116,8 @@ def load(opts) -> None:
     for n in opts.workers:
         name = f"{opts.study}-load-{n}-{int(time.time())}"
         commands = {f"dummy__{i}": "dummy" for i in range(opts.runs)}
-        spread.open_suite(storage, spread.configuration("dummy", name, commands), spread.storage_label(opts.storage))
+        config = spread.configuration("dummy", name, commands)
+        spread.open_suite(storage, config, spread.studies.storage_label(opts.storage))
         me = [sys.executable, os.path.abspath(__file__), "--storage", opts.storage, "--study", name]
         args = [*me, "--rows", str(opts.rows), "dummy-worker"]
         procs = [subprocess.Popen(args, stdout=subprocess.PIPE, text=True) for _ in range(n)]

@@ -8,9 +8,8 @@ import shlex
 import signal
 import sys
 import traceback
-import warnings
 
-from .common import RESULTS, SECRETS, OneLineErrorParser, fail, optuna, say
+from .common import RESULTS, OneLineErrorParser, fail, optuna, say
 from .objective import CHECKPOINTS, Setup, report_grid
 from .report import write_report
 from .space import (
@@ -23,7 +22,7 @@ from .space import (
     script_flags,
     unset_defaults,
 )
-from .studies import delete_study, open_storage, open_study, storage_label, stored_setup, worker_identity
+from .studies import connect, delete_study, open_study, storage_label, stored_setup, worker_identity
 from .trial import RUN_GRACE_S, SLOWEST_STEPS_PER_S
 from .worker import Stop, Worker
 
@@ -254,31 +253,11 @@ def references(opts: argparse.Namespace) -> list[float] | None:
 
 
 def storage_spec(opts: argparse.Namespace, name: str) -> str:
-    """--storage, $TUNE_STORAGE or the study's journal file; a database password goes into SECRETS."""
+    """--storage, $TUNE_STORAGE or the study's journal file."""
     spec = opts.storage or os.environ.get("TUNE_STORAGE") or os.path.join(RESULTS, f"{name}.journal")
-    if "://" in spec:
-        from sqlalchemy.engine import make_url
-
-        try:
-            password = make_url(spec).password
-        except Exception:
-            fail("--storage is neither a database URL (dialect+driver://user@host/database) nor a file path")
-        SECRETS.update(p for p in (password, os.environ.get("PGPASSWORD")) if p)
-    elif (opts.report or opts.delete_study) and not os.path.exists(spec):
+    if "://" not in spec and (opts.report or opts.delete_study) and not os.path.exists(spec):
         fail(f"no journal file {storage_label(spec)}: give the study's --storage")
     return spec
-
-
-def connect(spec: str, heartbeat: int):
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-    # We record heartbeats ourselves (see Worker.beat); Optuna warns about them outside Study.optimize.
-    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
-    try:
-        return open_storage(spec, heartbeat)
-    except Exception as e:
-        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        fail(f"cannot open storage {storage_label(spec)}: {text}")
 
 
 def report(storage, name: str, label: str, remove: str, out: str) -> None:

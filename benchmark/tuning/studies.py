@@ -14,7 +14,7 @@ import time
 import warnings
 from dataclasses import asdict
 
-from .common import ROOT, fail, optuna, say
+from .common import ROOT, SECRETS, fail, optuna, say
 from .objective import CHECKPOINTS, Setup, random_return
 from .process import alive, process_start
 
@@ -119,6 +119,28 @@ def reap_dead_workers(study, storage, me: dict) -> None:
 
 
 # %% Storage
+
+
+def connect(spec: str, heartbeat: int, error=fail):
+    """A command's storage: a database URL's password (from the URL or $PGPASSWORD) into SECRETS, so that no line
+    shows it; Optuna's logging and warnings quiet; a storage that cannot be opened, one line through `error`."""
+    if "://" in spec:
+        from sqlalchemy.engine import make_url
+
+        try:
+            password = make_url(spec).password
+        except Exception:
+            error("--storage is neither a database URL (dialect+driver://user@host/database) nor a file path")
+        SECRETS.update(p for p in (password, os.environ.get("PGPASSWORD")) if p)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    # Heartbeats are recorded by the workers themselves; Optuna warns about them outside Study.optimize.
+    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
+    try:
+        return open_storage(spec, heartbeat)
+    except Exception as e:
+        text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        error(f"cannot open storage {storage_label(spec)}: {text}")
 
 
 def open_storage(spec: str, heartbeat: int):
