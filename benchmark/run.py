@@ -570,7 +570,7 @@ def run_spread(opts: argparse.Namespace, jobs: list[tuple[Experiment, int]], out
 
     runs = {f"{e.name}__{s}": (e, s) for e, s in jobs}
     commands = {stem: " ".join(run_command(e, s)) for stem, (e, s) in runs.items()}
-    config = spread.configuration(opts.suite, opts.study or f"suite-{opts.suite}", commands)
+    config = spread.configuration(opts.suite, opts.study or f"suite-{opts.suite}", commands, opts.heartbeat)
     storage = spread.connect(opts.storage, opts.heartbeat)
 
     def run(stem: str, tick) -> tuple[dict, str]:

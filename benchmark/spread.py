@@ -23,6 +23,7 @@ is counted once: the first trial to finish it.
 """
 
 import base64
+import datetime
 import hashlib
 import json
 import os
@@ -71,13 +72,14 @@ def connect(spec: str, heartbeat: int):
     return studies.connect(spec, heartbeat, error=fail)
 
 
-def configuration(suite_name: str, study: str, commands: dict[str, str]) -> dict:
-    """What every worker of a suite must agree on: its study, its runs' commands and the scripts they execute."""
+def configuration(suite_name: str, study: str, commands: dict[str, str], heartbeat: int) -> dict:
+    """What every worker of a suite must agree on: its study, its runs' commands, the scripts they execute, and the
+    heartbeat (a worker beating slower than another's grace period would see its runs taken from it)."""
     scripts = {}
     for path in SCRIPTS:
         with open(os.path.join(ROOT, path), "rb") as f:
             scripts[path] = hashlib.sha256(f.read()).hexdigest()
-    return {"suite": suite_name, "study": study, "runs": commands, "scripts": scripts}
+    return {"suite": suite_name, "study": study, "runs": commands, "scripts": scripts, "heartbeat": heartbeat}
 
 
 def open_suite(storage, config: dict, label: str):
@@ -124,6 +126,8 @@ def difference(theirs: dict, mine: dict) -> str | None:
         parts += [f"none of {len(extra)} that this command has, such as {extra[0]}"] if extra else []
         parts += [f"another command for {len(changed)}, such as `{there[changed[0]]}`"] if changed else []
         return f"with other runs ({'; '.join(parts)})"
+    if theirs.get("heartbeat") != mine["heartbeat"]:
+        return f"with --heartbeat {theirs.get('heartbeat')} (this command: {mine['heartbeat']})"
     scripts = [p for p, digest in mine["scripts"].items() if theirs["scripts"].get(p) != digest]
     if scripts:
         return f"with other scripts ({', '.join(scripts)} differ from this checkout's)"
@@ -151,10 +155,29 @@ def finished_runs(study) -> dict:
 
 
 def last_100_mean(csv_text: str) -> float:
-    """The trial's value: the mean return of the run's last 100 episodes (column 3 of episodes.csv)."""
+    """The trial's value: the mean return of the run's last 100 episodes (column 3 of episodes.csv); 0 for a run
+    without a finished episode, as Optuna fails a trial told NaN."""
     returns = [float(line.split(",")[2]) for line in csv_text.splitlines()[1:] if line]
     tail = returns[-100:]
-    return sum(tail) / len(tail) if tail else float("nan")
+    return sum(tail) / len(tail) if tail else 0.0
+
+
+UNOWNED_S = 120  # a running trial without a worker's name this long was asked for by a worker that died at once
+
+
+def reap_unowned(study, storage) -> None:
+    """Fail and queue again the runs whose worker died between ask() and naming itself on the trial (within
+    milliseconds, or cut off from the database there): neither the heartbeat nor the journal's pid check sees them."""
+    now = datetime.datetime.now()
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if "worker" in trial.user_attrs or (now - trial.datetime_start).total_seconds() < UNOWNED_S:
+            continue
+        try:  # two workers may find it at once: only the first write of FAIL goes through
+            if storage.set_trial_state_values(trial._trial_id, TrialState.FAIL) is False:
+                continue
+        except optuna.exceptions.UpdateFinishedTrialError:
+            continue
+        retry(study, storage.get_trial(trial._trial_id), "its worker died as it took it")
 
 
 # %% The worker
@@ -208,7 +231,7 @@ class SuiteWorker:
     def slot(self) -> None:
         try:
             while self.signal is None and not self.errors:
-                taken = self.call(self.take)
+                taken = self.take()
                 if taken is None:
                     return
                 if taken == WAIT:
@@ -220,27 +243,51 @@ class SuiteWorker:
 
     def take(self):
         """The next waiting run as (trial, its run's name); WAIT while none waits but some run elsewhere (a dead
-        worker's may come back); None once the suite has no run waiting or running."""
-        reap_dead_workers(self.study, self.storage, self.me)  # a dead worker's runs: failed and queued again
-        if not self.study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-            return WAIT if self.study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)) else None
-        trial = self.study.ask()
-        if self.database:  # at once, or a run whose worker dies now goes unseen
-            self.storage.record_heartbeat(trial._trial_id)
-        stem = self.storage.get_trial(trial._trial_id).system_attrs.get("fixed_params", {}).get(PARAM)
+        worker's may come back); None once the suite has no run waiting or running. Each storage step is tried
+        again through an outage; ask() once: asked again, it would leave the first trial running, unowned."""
+        if not self.call(self.anything_waiting):
+            return WAIT if self.call(self.anything_running) else None
+        trial = self.call(self.study.ask)
+        stem = self.call(lambda: self.own(trial))
         if stem is None:  # another worker took the last waiting run since the count: ask() made an empty trial
-            trial.set_user_attr("empty", True)
-            self.study.tell(trial, state=TrialState.FAIL)
+            self.call(lambda: self.drop_empty(trial))
             return WAIT
-        trial.suggest_categorical(PARAM, self.choices)  # a parameter, so that tuning.studies.retry queues it again
-        trial.set_user_attr("worker", self.me)
-        attrs = self.storage.get_trial(trial._trial_id).user_attrs
-        if ("retry_of" in attrs or "rerun_of" in attrs) and stem in finished_runs(self.study):
-            trial.set_user_attr("finished_before", True)  # a late worker stored it after all (see store)
-            self.study.tell(trial, state=TrialState.FAIL)
+        if self.call(lambda: self.finished_before(trial, stem)):
             say(f"{stem} (trial {trial.number}): already finished by a worker the heartbeat had given up on; skipped")
             return WAIT
         return trial, stem
+
+    def anything_waiting(self) -> bool:
+        reap_dead_workers(self.study, self.storage, self.me)  # a dead worker's runs: failed and queued again
+        reap_unowned(self.study, self.storage)
+        return bool(self.study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
+
+    def anything_running(self) -> bool:
+        return bool(self.study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
+
+    def own(self, trial) -> str | None:
+        """The heartbeat at once (or a run whose worker dies now goes unseen), the run's parameter (so that
+        tuning.studies.retry queues it again) and this worker's name on the trial; the run's name, if it has one."""
+        if self.database:
+            self.storage.record_heartbeat(trial._trial_id)
+        stem = self.storage.get_trial(trial._trial_id).system_attrs.get("fixed_params", {}).get(PARAM)
+        if stem is not None:
+            trial.suggest_categorical(PARAM, self.choices)
+            trial.set_user_attr("worker", self.me)
+        return stem
+
+    def drop_empty(self, trial) -> None:
+        trial.set_user_attr("empty", True)
+        self.study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
+
+    def finished_before(self, trial, stem: str) -> bool:
+        """A run queued again that a late worker stored after all (see store): its trial fails, unrun."""
+        attrs = self.storage.get_trial(trial._trial_id).user_attrs
+        if ("retry_of" not in attrs and "rerun_of" not in attrs) or stem not in finished_runs(self.study):
+            return False
+        trial.set_user_attr("finished_before", True)
+        self.study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
+        return True
 
     def execute(self, trial, stem: str) -> None:
         """Run it, then store it; a signal puts it back, a failed script fails its trial (no retry: it would fail
@@ -264,6 +311,9 @@ class SuiteWorker:
             return
         with open(csv_path, newline="") as f:  # as written: the csv module ends its rows with \r\n
             text = f.read()
+        with self.lock:  # a database lost during the run: storing it gets the whole of OUTAGE_LIMIT_S
+            if self.outage_since is not None:
+                self.outage_since = time.monotonic()
         self.call(lambda: self.store(trial, stem, record, text))
         head = record["summary"].splitlines()[0].split(";")[0] if record["summary"] else ""
         say(f"{stem} (trial {trial.number}) finished: {head}, eval {record['eval']['mean']:.2f}")
@@ -296,7 +346,9 @@ class SuiteWorker:
         try:
             for key, item in attrs.items():
                 trial.set_user_attr(key, item)
-            self.study.tell(trial, value)
+            told = self.study.tell(trial, value, skip_if_finished=True)
+            if told.state != TrialState.COMPLETE:
+                raise optuna.exceptions.UpdateFinishedTrialError(f"trial {trial.number} is {told.state.name}")
         except optuna.exceptions.UpdateFinishedTrialError:
             distributions = {PARAM: optuna.distributions.CategoricalDistribution(self.choices)}
             late = {**attrs, "worker": self.me, "late_for": trial.number}
@@ -307,16 +359,15 @@ class SuiteWorker:
             say(f"{stem} (trial {trial.number}): given up on while this worker was cut off; stored all the same")
 
     def put_back(self, trial, why: str, counts: bool) -> None:
-        try:
-            self.study.tell(trial, state=TrialState.FAIL)
-        except optuna.exceptions.UpdateFinishedTrialError:
-            return  # failed by another worker already, which queued it again
-        frozen = self.storage.get_trial(trial._trial_id)
+        """Fail the run's trial and queue the run again; one another worker failed already, it queued again."""
+        if self.storage.get_trial(trial._trial_id).state != TrialState.RUNNING:
+            return
+        frozen = self.study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
         retry(self.study, frozen, why, counts=counts)
 
     def fail_run(self, trial, stem: str, error: str) -> None:
         trial.set_user_attr("error", error[-4000:])
-        self.study.tell(trial, state=TrialState.FAIL)
+        self.study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
         lines = [line.strip(" │╭╮╰╯─") for line in error.splitlines()]  # tyro draws a box around its errors
         lines = [line for line in lines if line]
         said = [line for line in lines if "error" in line.lower() or "unrecognized" in line.lower()] or lines or [""]

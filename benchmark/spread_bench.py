@@ -116,7 +116,7 @@ def load(opts) -> None:
     for n in opts.workers:
         name = f"{opts.study}-load-{n}-{int(time.time())}"
         commands = {f"dummy__{i}": "dummy" for i in range(opts.runs)}
-        config = spread.configuration("dummy", name, commands)
+        config = spread.configuration("dummy", name, commands, 60)
         spread.open_suite(storage, config, spread.studies.storage_label(opts.storage))
         me = [sys.executable, os.path.abspath(__file__), "--storage", opts.storage, "--study", name]
         args = [*me, "--rows", str(opts.rows), "dummy-worker"]

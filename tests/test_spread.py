@@ -7,7 +7,6 @@ import json
 import os
 import re
 import signal
-import subprocess
 import sys
 import time
 
@@ -67,22 +66,29 @@ def processes_under(folder: str) -> list[int]:
 def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path, postgres):
     """Worker a takes the URL with its password, b the URL without it and the password from $PGPASSWORD. a is killed
     with SIGKILL mid-run: its run dies with it, b fails its trial once the heartbeat is 2 s old and runs it again.
-    The suite's two runs are each in results.json once (gathered from the storage on a third machine), their
-    episodes byte for byte those of a one-machine run, and the password is nowhere in what they print or write."""
-    study, flags = "kill", ["--seeds", "1", "--workers", "1", "--heartbeat", "1"]
+    The suite's four runs are each in results.json once (gathered from the storage on a third machine), their
+    episodes byte for byte the files run_one wrote (benchmark/spread_bench.py's check compares whole suites with
+    a one-machine run), and the password is nowhere in what they print or write, nor in the runs' environment."""
+    study, flags = "kill", ["--seeds", "2", "--workers", "1", "--heartbeat", "1"]
     b = machine(tmp_path, "b", study, postgres["bare"], *flags, env={"PGPASSWORD": postgres["password"]})
     b.wait_for(r"cartpole__1 \(trial 0\) started")
+    (run_b,) = processes_under(str(tmp_path / "b" / "tmp"))
+    with open(f"/proc/{run_b}/environ", "rb") as f:
+        assert b"PGPASSWORD" not in f.read()  # the runs never see the database's password
     a = machine(tmp_path, "a", study, postgres["url"], *flags)
     a.wait_for(r"\(trial \d+\) started")
     time.sleep(1.0)  # importing torch, or training: mid-run
+    (run_a,) = processes_under(str(tmp_path / "a" / "tmp"))
     a.proc.send_signal(signal.SIGKILL)
     a.proc.wait()
+    deadline = time.time() + 5
+    while processes_under(str(tmp_path / "a" / "tmp")) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not processes_under(str(tmp_path / "a" / "tmp"))  # its run died with it, not at its end
     out_b = b.finish(timeout=300)
-    time.sleep(0.5)
-    assert not processes_under(str(tmp_path / "a" / "tmp"))  # its run died with it
     killed = int(re.search(DROPPED_BEAT.format(a.proc.pid), out_b).group(1))
     trials = trials_by_run(postgres["url"], study)
-    assert sorted(trials) == ["cartpole__1", "pendulum__11"]
+    assert sorted(trials) == ["cartpole__1", "cartpole__2", "pendulum__11", "pendulum__12"]
     for run, those in trials.items():
         states = [t.state.name for t in those]
         assert states.count("COMPLETE") == 1, (run, states)
@@ -90,21 +96,15 @@ def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path
             assert states == ["FAIL", "COMPLETE"] and those[1].user_attrs["retry_of"] == killed
     assert not run_dirs(tmp_path / "b")  # b's runs left no directory
 
-    c = machine(tmp_path, "c", study, postgres["url"], "--seeds", "1", "--aggregate-only")
-    out_c = c.finish()
-    assert "2 of 2 runs of the suite finished in postgresql+psycopg://tuner:***@127.0.0.1" in out_c
-    one = subprocess.run(
-        [sys.executable, RUN, "--suite", "tiny", "--seeds", "1", "--results", str(tmp_path / "one"), "--workers", "2"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
+    c = machine(
+        tmp_path, "c", study, postgres["url"], "--seeds", "2", "--workers", "1", "--heartbeat", "1", "--aggregate-only"
     )
-    assert one.returncode == 0, one.stderr
-    expected = {"cartpole": [1], "pendulum": [11]}
-    assert runs_of(tmp_path / "c" / "results") == runs_of(tmp_path / "one") == expected
-    for run in trials:
+    out_c = c.finish()
+    assert "4 of 4 runs of the suite finished in postgresql+psycopg://tuner:***@127.0.0.1" in out_c
+    assert runs_of(tmp_path / "c" / "results") == {"cartpole": [1, 2], "pendulum": [11, 12]}
+    for run in trials:  # b ran all four in the end, through run_one as a one-machine run does: its own copies
         gathered = (tmp_path / "c" / "results" / "tiny" / "episodes" / f"{run}.csv").read_bytes()
-        assert gathered == (tmp_path / "one" / "tiny" / "episodes" / f"{run}.csv").read_bytes(), run
+        assert gathered == (tmp_path / "b" / "results" / "tiny" / "episodes" / f"{run}.csv").read_bytes(), run
     md = (tmp_path / "c" / "results" / "tiny" / "results.md").read_text()
     assert "--storage postgresql+psycopg://tuner:***@127.0.0.1" in md
     for text in (a.text(), out_b, out_c, md, postgres["dump"]()):
@@ -175,25 +175,35 @@ def test_database_lost_mid_suite_loses_no_run(tmp_path, postgres):
 
 
 def test_a_machine_with_other_flags_or_scripts_is_refused(tmp_path, postgres):
-    """A suite started with --seeds 1 --only pendulum: the same command joins it, --seeds 2 or --only cartpole is
-    refused in one line (exit 2) before any run starts; a checkout whose scripts differ is refused too."""
+    """A suite started with --seeds 1 --only pendulum: the same command joins it, --seeds 2, --only cartpole or
+    another --heartbeat is refused in one line (exit 2) before any run starts; so is a checkout whose scripts
+    differ."""
     study = "flags"
     first = machine(tmp_path, "first", study, postgres["url"], "--seeds", "1", "--only", "pendulum")
     assert "1 of 1 runs of the suite finished" in first.finish()
     same = machine(tmp_path, "same", study, postgres["url"], "--seeds", "1", "--only", "pendulum")
     assert "started" not in same.finish()
     for name, flags, why in [
-        ("seeds", ["--seeds", "2", "--only", "pendulum"], r"none of 1 that this command has, such as pendulum__12"),
-        ("only", ["--seeds", "1", "--only", "cartpole"], r"1 that this command has not, such as pendulum__11; none"),
+        (
+            "seeds",
+            ["--seeds", "2", "--only", "pendulum"],
+            r"other runs \(none of 1 that this command has, such as pendulum__12",
+        ),
+        (
+            "only",
+            ["--seeds", "1", "--only", "cartpole"],
+            r"other runs \(1 that this command has not, such as pendulum__11; none",
+        ),
+        ("beat", ["--seeds", "1", "--only", "pendulum", "--heartbeat", "30"], r"--heartbeat 60 \(this command: 30\)"),
     ]:
         other = machine(tmp_path, name, study, postgres["url"], *flags)
         assert other.proc.wait(60) == 2
         (line,) = other.text().strip().splitlines()
-        assert re.fullmatch(rf"run\.py: error: study 'flags' in \S+ was started with other runs \({why}.*", line), line
+        assert re.fullmatch(rf"run\.py: error: study 'flags' in \S+ was started with {why}.*", line), line
     sys.path.insert(0, os.path.join(ROOT, "benchmark"))
     import spread
 
-    mine = spread.configuration("tiny", study, {"pendulum__11": "python ppo_continuous.py ..."})
+    mine = spread.configuration("tiny", study, {"pendulum__11": "python ppo_continuous.py ..."}, 60)
     theirs = {**mine, "scripts": {**mine["scripts"], "ppo_continuous.py": "0" * 64}}
     assert spread.difference(theirs, mine) == "with other scripts (ppo_continuous.py differ from this checkout's)"
     assert spread.difference(mine, mine) is None

@@ -48,9 +48,12 @@ def die_with_parent(parent: int):
     """preexec_fn: on Linux the run gets SIGKILL when this worker dies, even by SIGKILL: a killed worker
     leaves no training behind."""
 
+    # Looked up here, in the parent: a dlopen between fork and exec can deadlock in a process with threads.
+    prctl = ctypes.CDLL(None).prctl if sys.platform.startswith("linux") else None
+
     def set_signal() -> None:
-        if sys.platform.startswith("linux"):
-            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+        if prctl is not None:
+            prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
             if os.getppid() != parent:  # the worker died before prctl
                 os._exit(1)
 

@@ -65,7 +65,8 @@ def retry(study, trial, why: str = "", counts: bool = True) -> None:
         return
     kept = {k: attrs[k] for k in ("retry_of", "reruns") if k in attrs}  # a retry stays a retry
     more = {"retry_of": trial.number} if counts else {"rerun_of": trial.number, "reruns": attrs.get("reruns", 0) + 1}
-    study.enqueue_trial(trial.params, user_attrs={**kept, **more})
+    params = trial.params or trial.system_attrs.get("fixed_params", {})  # an enqueued trial left before its suggest
+    study.enqueue_trial(params, user_attrs={**kept, **more})
     say(f"trial {trial.number}: {why}; marked failed and queued to run again")
 
 
