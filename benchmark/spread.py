@@ -8,8 +8,8 @@ any machines at any time, each take the next run that no one has.
 A run's way through the storage (Optuna's, opened as the tuner opens it: tuning/studies.py):
 - made:     the first worker creates the study (`--study`, by default `suite-<name>`), enqueues a trial per run
             (its parameter `run`: the run's name, `<experiment>__<seed>`), and stores the suite's configuration
-            last: each run's command and a hash of each script. A worker whose configuration differs is refused
-            in a line.
+            last: each run's command, a hash of each script, and --heartbeat. A worker whose configuration
+            differs is refused in a line.
 - taken:    `study.ask()` pops a waiting trial, atomically in the storage; while the run goes, its worker records
             the trial's heartbeat (a database), or its pid stands for it (a journal, one machine).
 - finished: the run's record and its episodes.csv (zlib, base64, in pieces that any database's TEXT column holds)

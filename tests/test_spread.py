@@ -175,14 +175,13 @@ def test_database_lost_mid_suite_loses_no_run(tmp_path, postgres):
 
 
 def test_a_machine_with_other_flags_or_scripts_is_refused(tmp_path, postgres):
-    """A suite started with --seeds 1 --only pendulum: the same command joins it, --seeds 2, --only cartpole or
-    another --heartbeat is refused in one line (exit 2) before any run starts; so is a checkout whose scripts
-    differ."""
+    """A suite started with --seeds 1 --only pendulum (the same command joins it: the other tests' workers do):
+    --seeds 2, --only cartpole or another --heartbeat is refused in one line (exit 2) before any run starts; so is
+    a checkout whose scripts differ."""
     study = "flags"
     first = machine(tmp_path, "first", study, postgres["url"], "--seeds", "1", "--only", "pendulum")
     assert "1 of 1 runs of the suite finished" in first.finish()
-    same = machine(tmp_path, "same", study, postgres["url"], "--seeds", "1", "--only", "pendulum")
-    assert "started" not in same.finish()
+    refused = []
     for name, flags, why in [
         (
             "seeds",
@@ -196,7 +195,8 @@ def test_a_machine_with_other_flags_or_scripts_is_refused(tmp_path, postgres):
         ),
         ("beat", ["--seeds", "1", "--only", "pendulum", "--heartbeat", "30"], r"--heartbeat 60 \(this command: 30\)"),
     ]:
-        other = machine(tmp_path, name, study, postgres["url"], *flags)
+        refused.append((machine(tmp_path, name, study, postgres["url"], *flags), why))  # the three at once
+    for other, why in refused:
         assert other.proc.wait(60) == 2
         (line,) = other.text().strip().splitlines()
         assert re.fullmatch(rf"run\.py: error: study 'flags' in \S+ was started with {why}.*", line), line
