@@ -10,6 +10,8 @@ Usage:
     python benchmark/run.py --suite peers --workers 2        # SB3 + rl-zoo3's hyperparameters on the envs, budgets
                                                              #   and seeds of defaults and mujoco (sb3_zoo.py)
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
+    python benchmark/run.py --suite mujoco --storage URL       # on each of many machines, a database between them;
+                                                             #   with --aggregate-only, the tables (spread.py)
     python benchmark/run.py --grid                           # README's picture: the defaults' curves, every env
     python benchmark/run.py --readme                         # rewrite README's results table, ours and the peer's
     python benchmark/run.py --suite tiny --results /tmp/bench  # seconds: what tests/test_benchmark.py runs
