@@ -63,6 +63,14 @@ def processes_under(folder: str) -> list[int]:
     return found
 
 
+def the_run(home, timeout: float = 30) -> list[int]:
+    """The pids of the run a worker started, once there: its "started" line comes just before the process."""
+    deadline = time.time() + timeout
+    while not processes_under(str(home / "tmp")) and time.time() < deadline:
+        time.sleep(0.05)
+    return processes_under(str(home / "tmp"))
+
+
 def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path, postgres):
     """Worker a takes the URL with its password, b the URL without it and the password from $PGPASSWORD. a is killed
     with SIGKILL mid-run: its run dies with it, b fails its trial once the heartbeat is 2 s old and runs it again.
@@ -72,13 +80,16 @@ def test_two_machines_one_killed_run_each_run_once_as_one_machine_would(tmp_path
     study, flags = "kill", ["--seeds", "2", "--workers", "1", "--heartbeat", "1"]
     b = machine(tmp_path, "b", study, postgres["bare"], *flags, env={"PGPASSWORD": postgres["password"]})
     b.wait_for(r"cartpole__1 \(trial 0\) started")
-    (run_b,) = processes_under(str(tmp_path / "b" / "tmp"))
-    with open(f"/proc/{run_b}/environ", "rb") as f:
-        assert b"PGPASSWORD" not in f.read()  # the runs never see the database's password
+    runs_b = the_run(tmp_path / "b")
+    assert runs_b
+    for pid in runs_b:  # the runs never see the database's password
+        with open(f"/proc/{pid}/environ", "rb") as f:
+            environment = f.read()
+        assert b"PGPASSWORD" not in environment and postgres["password"].encode() not in environment
     a = machine(tmp_path, "a", study, postgres["url"], *flags)
     a.wait_for(r"\(trial \d+\) started")
     time.sleep(1.0)  # importing torch, or training: mid-run
-    (run_a,) = processes_under(str(tmp_path / "a" / "tmp"))
+    assert the_run(tmp_path / "a")
     a.proc.send_signal(signal.SIGKILL)
     a.proc.wait()
     deadline = time.time() + 5
