@@ -137,7 +137,7 @@ def difference(theirs: dict, mine: dict) -> str | None:
 def pack(text: str) -> dict[str, str]:
     """episodes.csv as user attributes: zlib, base64, in pieces of PIECE characters."""
     packed = base64.b64encode(zlib.compress(text.encode(), 9)).decode()
-    pieces = [packed[i : i + PIECE] for i in range(0, len(packed), PIECE)] or [""]
+    pieces = [packed[i : i + PIECE] for i in range(0, len(packed), PIECE)]  # never empty: zlib writes a header
     return {f"episodes.{i}": piece for i, piece in enumerate(pieces)} | {"episodes.pieces": len(pieces)}
 
 

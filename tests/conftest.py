@@ -344,6 +344,20 @@ class Worker:
         return [int(p) for p in re.findall(r"started \(pid (\d+)\)", self.text())]
 
 
+def through_an_outage(worker: Worker, postgres: dict, seconds: float = 5) -> str:
+    """Stop the PostgreSQL server under a running worker; once it has said so in a line, wait `seconds` (the worker
+    must live on), start the server again, and wait for the worker's line that it is back: the worker's output."""
+    postgres["stop"]()
+    try:
+        worker.wait_for(r"database unreachable \(.+\); the runs go on, trying again every 1 s\n", timeout=60)
+        time.sleep(seconds)
+        assert worker.proc.poll() is None
+    finally:
+        postgres["start"]()
+    worker.wait_for(r"database reachable again after \d+ s")
+    return worker.finish()
+
+
 def pg_binaries() -> str | None:
     found = shutil.which("pg_ctl")  # often a link into /usr/lib/postgresql/<version>/bin
     for d in [

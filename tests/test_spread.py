@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from conftest import ROOT, Worker, require_module
+from conftest import ROOT, Worker, require_module, through_an_outage
 
 RUN = "benchmark/run.py"
 DROPPED_BEAT = r"trial (\d+): the heartbeat of its worker \S+:{} stopped \(dead, paused, or cut off from the database\)"
@@ -153,15 +153,7 @@ def test_database_lost_mid_suite_loses_no_run(tmp_path, postgres):
     w = machine(tmp_path, "w", study, postgres["url"], "--seeds", "1", "--workers", "1", "--heartbeat", "30")
     w.wait_for(r"cartpole__1 \(trial 0\) finished")
     w.wait_for(r"pendulum__11 \(trial 1\) started")
-    postgres["stop"]()
-    try:
-        w.wait_for(r"database unreachable \(.+\); the runs go on, trying again every 1 s\n", timeout=60)
-        time.sleep(5)  # the run ends meanwhile, or goes on: stored once the server is back, either way
-        assert w.proc.poll() is None
-    finally:
-        postgres["start"]()
-    w.wait_for(r"database reachable again after \d+ s")
-    out = w.finish()
+    out = through_an_outage(w, postgres)
     assert out.count("database unreachable") == 1 and "Traceback" not in out, out
     assert not re.search(r"\(trial \d+\) failed|marked failed|given up on", out), out
     trials = trials_by_run(postgres["url"], study)

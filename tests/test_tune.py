@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from conftest import ROOT, Worker, require_module
+from conftest import ROOT, Worker, require_module, through_an_outage
 
 try:
     import optuna
@@ -366,15 +366,7 @@ def test_lost_database_postgresql(tmp_path, postgres):
     args = [*TINY, "--seeds", "1", "--study", "pglost", "--trials", "2", "--heartbeat", "30"]
     w = Worker(tmp_path, "w", *args, env={"TUNE_STORAGE": postgres["url"]})
     w.wait_for(r"trial 0: CartPole-v1 seed 1 started \(pid (\d+)\)")
-    postgres["stop"]()
-    try:
-        w.wait_for(r"database unreachable \(.+\); the runs go on, trying again every 1 s\n", timeout=60)
-        time.sleep(5)
-        assert w.proc.poll() is None
-    finally:
-        postgres["start"]()
-    w.wait_for(r"database reachable again after \d+ s")
-    out = w.finish()
+    out = through_an_outage(w, postgres)
     assert out.count("database unreachable") == 1 and "Traceback" not in out, out
     assert not re.search(r"trial \d+ failed|marked failed", out), out
     states = by_state(optuna.load_study(study_name="pglost", storage=postgres["url"]))
