@@ -416,8 +416,11 @@ MISSING = "—"  # a cell whose runs have not been made
 
 
 def mean_and_std(values: list[float]) -> str:
-    """Returns as the README shows them, `mean ± std`: no decimals for a mean from 1,000 on, one below."""
+    """Returns as the README shows them, `mean ± std` (one run: its value alone, not a std of 0): no decimals for a
+    mean from 1,000 on, one below."""
     fmt = "{:,.0f}" if abs(np.mean(values)) >= 1000 else "{:,.1f}"
+    if len(values) == 1:
+        return fmt.format(values[0])
     return f"{fmt.format(np.mean(values))} ± {fmt.format(np.std(values))}"
 
 

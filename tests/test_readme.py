@@ -22,8 +22,9 @@ bench = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(bench)
 
 RESULTS_HEADER = bench.README_HEADER
-# "-75.7 ± 0.5": mean ± std over seeds of the last-100-episode mean, or of the deterministic evaluation's mean.
-FINAL = re.compile(r"(-?[\d,]+(?:\.\d+)?) ± ([\d,]+(?:\.\d+)?)")
+# "-75.7 ± 0.5": mean ± std over seeds of the last-100-episode mean, or of the deterministic evaluation's mean;
+# one seed's value stands alone.
+FINAL = re.compile(r"(-?[\d,]+(?:\.\d+)?)(?: ± ([\d,]+(?:\.\d+)?))?")
 # "10/10, median 27,500 steps (worst 41,176)": runs stopped by --target-return.
 SOLVED = re.compile(r"(\d+)/(\d+), median ([\d,]+) steps \(worst ([\d,]+)\)")
 BUDGET = re.compile(r"R20 (-?[\d.]+)|(\d+)(k|M)")
@@ -90,9 +91,7 @@ def check_training_cell(cell: str, exp: dict | None, what: str) -> None:
         assert_shown(median, float(np.median(reached)), f"{what} median steps")
         assert_shown(worst, float(reached.max()), f"{what} worst steps")
     elif match := FINAL.fullmatch(cell):
-        final = [r["final_return_100"] for r in runs]
-        assert_shown(match.group(1), float(np.mean(final)), f"{what} mean")
-        assert_shown(match.group(2), float(np.std(final)), f"{what} std")
+        check_mean_std(match, [r["final_return_100"] for r in runs], what)
     else:
         pytest.fail(f"README: {what}'s cell {cell!r} is in neither form this test reads")
 
@@ -106,8 +105,15 @@ def check_eval_cell(cell: str, exp: dict | None, what: str) -> None:
         return
     match = FINAL.match(cell)
     assert match, f"README: {what}'s cell {cell!r}"
+    check_mean_std(match, values, what)
+
+
+def check_mean_std(match: re.Match, values: list[float], what: str) -> None:
+    """A FINAL cell against its values: their mean, and their std unless there is one value, shown alone."""
     assert_shown(match.group(1), float(np.mean(values)), f"{what} mean")
-    assert_shown(match.group(2), float(np.std(values)), f"{what} std")
+    assert (match.group(2) is None) == (len(values) == 1), f"README: {what} shows a std for {len(values)} value(s)"
+    if match.group(2) is not None:
+        assert_shown(match.group(2), float(np.std(values)), f"{what} std")
 
 
 def check_results_table(readme: str, results: str) -> None:
