@@ -7,7 +7,9 @@ Usage:
 The first argument is an env id; after `--` come ppo_continuous.py's own flags, and `--probe-obs-clip C`, which
 clips normalized observations to +-C instead of the script's 10, and `--probe-std-floor F`, which divides each
 observation feature by max(its running std, F), not by its std, and `--probe-layernorm`, which puts a LayerNorm
-after each hidden layer's Linear, before its activation. The changes the script's flags make need no probe.
+after each hidden layer's Linear, before its activation, and `--probe-actor-sees N` (`--probe-critic-sees N`),
+which feeds the actor (the critic) only the first N observation features, and `--probe-adam-eps E`, Adam's eps
+instead of the script's 1e-5. The changes the script's flags make need no probe.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
 episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table. The env
 Ant-v5-nocfrc in a file's name stands for Ant-v5 with NO_CONTACT_FORCES, the flag that leaves them out.
@@ -43,6 +45,16 @@ CHANGES = {
     "nonormobs-logstd-1": ("`--no-norm-obs --init-log-std -1` (two changes)", "--no-norm-obs --init-log-std -1"),
     "logstd-1-ent0.01": ("`--init-log-std -1 --ent-coef 0.01` (two changes)", "--init-log-std -1 --ent-coef 0.01"),
     "nonormrew": (None, "--no-norm-reward"),
+    "actor27": (
+        "the actor sees the first 27 features, not the contact forces; the critic sees all",
+        "--probe-actor-sees 27",
+    ),
+    "critic27": (
+        "the critic sees the first 27 features, not the contact forces; the actor sees all",
+        "--probe-critic-sees 27",
+    ),
+    "adameps1e-3": ("Adam's eps 1e-3, not 1e-5", "--probe-adam-eps 1e-3"),
+    "adameps1e-4": ("Adam's eps 1e-4, not 1e-5", "--probe-adam-eps 1e-4"),
     "nonormobs-nonormrew": ("`--no-norm-obs --no-norm-reward` (two changes)", "--no-norm-obs --no-norm-reward"),
     "sb3recipe": (
         "SB3's plain PPO recipe, all of it: no normalization, 64x64 tanh, log-std 0, gamma 0.99, constant lr",
@@ -111,6 +123,31 @@ def write_table() -> None:
         f.write("\n".join(lines) + "\n")
 
 
+class FirstFeatures(torch.nn.Module):
+    """The first n features of its input (a layer the script's plain forward runs as the module it is)."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.n = n
+
+    def forward(self, x):
+        return x[..., : self.n]
+
+
+def see_only(side: str, n: int) -> None:
+    """Rebuild the agent's actor or critic so that it reads the first n observation features alone."""
+    plain_init = ppo_continuous.Agent.__init__
+
+    def init(self, obs_dim, action_dim, hidden_sizes=(64, 64), activation="tanh", init_log_std=0.0):
+        plain_init(self, obs_dim, action_dim, hidden_sizes, activation, init_log_std)
+        act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[activation]
+        out, gain = (action_dim, 0.01) if side == "actor" else (1, 1.0)
+        net = ppo_continuous.mlp([n, *hidden_sizes, out], act, out_gain=gain)
+        setattr(self, side, torch.nn.Sequential(FirstFeatures(n), *net))
+
+    ppo_continuous.Agent.__init__ = init
+
+
 def main() -> None:
     if sys.argv[1:] == ["--table"]:
         return write_table()
@@ -144,6 +181,21 @@ def main() -> None:
             return torch.nn.Sequential(*layers)
 
         ppo_continuous.mlp = mlp_with_layernorm
+    for side in ("actor", "critic"):
+        if f"--probe-{side}-sees" in flags:
+            i = flags.index(f"--probe-{side}-sees")
+            see_only(side, int(flags[i + 1]))
+            flags = flags[:i] + flags[i + 2 :]
+    if "--probe-adam-eps" in flags:
+        i = flags.index("--probe-adam-eps")
+        eps = float(flags[i + 1])
+        flags = flags[:i] + flags[i + 2 :]
+        adam = torch.optim.Adam
+
+        def adam_with_eps(params, lr, **kwargs):
+            return adam(params, lr, **{**kwargs, "eps": eps})
+
+        torch.optim.Adam = adam_with_eps
     sys.argv = ["ppo_continuous.py", "--env", env_id, *flags]
     ppo_continuous.main()
 
