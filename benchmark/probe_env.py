@@ -54,7 +54,6 @@ CHANGES = {
         "--probe-critic-sees 27",
     ),
     "adameps1e-3": ("Adam's eps 1e-3, not 1e-5", "--probe-adam-eps 1e-3"),
-    "adameps1e-4": ("Adam's eps 1e-4, not 1e-5", "--probe-adam-eps 1e-4"),
     "nonormobs-nonormrew": ("`--no-norm-obs --no-norm-reward` (two changes)", "--no-norm-obs --no-norm-reward"),
     "sb3recipe": (
         "SB3's plain PPO recipe, all of it: no normalization, 64x64 tanh, log-std 0, gamma 0.99, constant lr",
