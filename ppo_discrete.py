@@ -79,7 +79,7 @@ class Args:
     """Adam learning rate, shared by actor and critic. Typical: 1e-4 to 3e-3."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over `total_timesteps`."""
-    gamma: float = 0.99
+    gamma: float = 0.999
     """Discount factor. Typical: 0.9 (short-horizon control) to 0.999."""
     gae_lambda: float = 0.97
     """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, noisy)."""
