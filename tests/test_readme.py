@@ -149,13 +149,21 @@ def test_readme_results_table_matches_the_committed_runs():
     check_results_table(read("README.md"), bench.RESULTS)
 
 
+def bump_last_digit(cell: str, after: str = "") -> str:
+    """`cell` with the last digit of the first number after `after` changed: 28,212 -> 28,213, -75.2 -> -75.3."""
+    start = cell.index(after) + len(after)
+    number = re.compile(r"\d[\d,]*(\.\d+)?").search(cell, start)
+    last = number.end() - 1
+    return cell[:last] + str((int(cell[last]) + 1) % 10) + cell[last + 1 :]
+
+
 def test_a_figure_that_differs_from_the_runs_turns_the_check_red():
     """The check itself, on copies of the README with one figure changed in the last digit shown."""
     readme = read("README.md")
     rows = results_table(readme)
     for old, new in (
-        (rows[0][3], rows[0][3].replace("median 27,500", "median 27,600")),
-        (rows[1][3], "-75.8 ± 0.5"),
+        (rows[0][3], bump_last_digit(rows[0][3], "median ")),
+        (rows[1][3], bump_last_digit(rows[1][3])),
         (rows[1][2], "5 / 1"),
     ):
         assert old != new and old in readme
