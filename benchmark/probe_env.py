@@ -36,6 +36,7 @@ CHANGES = {
     "obsclip5": ("normalized observations clipped to +-5, not 10", "--probe-obs-clip 5"),
     "nonormobs": (None, "--no-norm-obs"),
     "stdfloor0.3": ("normalized by max(std, 0.3), not by std", "--probe-std-floor 0.3"),
+    "stdfloor0.5": ("normalized by max(std, 0.5), not by std", "--probe-std-floor 0.5"),
     "stdfloor1": ("normalized by max(std, 1), not by std: never scaled up", "--probe-std-floor 1"),
     "logstd-1": (None, "--init-log-std -1"),
     "logstd-0.75": (None, "--init-log-std -0.75"),
