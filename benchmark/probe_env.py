@@ -9,7 +9,9 @@ clips normalized observations to +-C instead of the script's 10, and `--probe-st
 observation feature by max(its running std, F), not by its std, and `--probe-layernorm`, which puts a LayerNorm
 after each hidden layer's Linear, before its activation, and `--probe-actor-sees N` (`--probe-critic-sees N`),
 which feeds the actor (the critic) only the first N observation features, and `--probe-adam-eps E`, Adam's eps
-instead of the script's 1e-5. The changes the script's flags make need no probe.
+instead of the script's 1e-5, and `--probe-obs-prior N`, which starts the observation statistics from N
+observations of mean 0 and variance 1 instead of the script's 1e-4, so a feature's std leaves 1 only as its
+data outweighs them. The changes the script's flags make need no probe.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
 episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table. The env
 Ant-v5-nocfrc in a file's name stands for Ant-v5 with NO_CONTACT_FORCES, the flag that leaves them out.
@@ -37,6 +39,7 @@ CHANGES = {
     "nonormobs": (None, "--no-norm-obs"),
     "stdfloor0.3": ("normalized by max(std, 0.3), not by std", "--probe-std-floor 0.3"),
     "stdfloor0.5": ("normalized by max(std, 0.5), not by std", "--probe-std-floor 0.5"),
+    "obsprior1e5": ("observation statistics start from 100k observations of variance 1", "--probe-obs-prior 1e5"),
     "stdfloor1": ("normalized by max(std, 1), not by std: never scaled up", "--probe-std-floor 1"),
     "logstd-1": (None, "--init-log-std -1"),
     "logstd-0.75": (None, "--init-log-std -0.75"),
@@ -186,6 +189,18 @@ def main() -> None:
             i = flags.index(f"--probe-{side}-sees")
             see_only(side, int(flags[i + 1]))
             flags = flags[:i] + flags[i + 2 :]
+    if "--probe-obs-prior" in flags:
+        i = flags.index("--probe-obs-prior")
+        prior = float(flags[i + 1])
+        flags = flags[:i] + flags[i + 2 :]
+        plain_init = ppo_continuous.RunningMeanStd.__init__
+
+        def init_with_prior(self, shape=()):
+            plain_init(self, shape)
+            if shape != ():  # the observations' statistics; the reward scaler's (a scalar) keep the tiny prior
+                self.count = prior
+
+        ppo_continuous.RunningMeanStd.__init__ = init_with_prior
     if "--probe-adam-eps" in flags:
         i = flags.index("--probe-adam-eps")
         eps = float(flags[i + 1])
