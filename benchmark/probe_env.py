@@ -151,20 +151,26 @@ def see_only(side: str, n: int) -> None:
     ppo_continuous.Agent.__init__ = init
 
 
+def take(flags: list[str], name: str) -> tuple[str | None, list[str]]:
+    """The value that follows `name` in `flags`, and the flags without the two; None and `flags` where it is absent."""
+    if name not in flags:
+        return None, flags
+    i = flags.index(name)
+    return flags[i + 1], flags[:i] + flags[i + 2 :]
+
+
 def main() -> None:
     if sys.argv[1:] == ["--table"]:
         return write_table()
     if len(sys.argv) < 3 or sys.argv[2] != "--":
         raise SystemExit(__doc__.split("\n\n")[1])
     env_id, flags = sys.argv[1], sys.argv[3:]
-    if "--probe-obs-clip" in flags:
-        i = flags.index("--probe-obs-clip")
-        ppo_continuous.RunningMeanStd.normalize.__defaults__ = (float(flags[i + 1]),)
-        flags = flags[:i] + flags[i + 2 :]
-    if "--probe-std-floor" in flags:
-        i = flags.index("--probe-std-floor")
-        floor = float(flags[i + 1])
-        flags = flags[:i] + flags[i + 2 :]
+    clip, flags = take(flags, "--probe-obs-clip")
+    if clip is not None:
+        ppo_continuous.RunningMeanStd.normalize.__defaults__ = (float(clip),)
+    floor, flags = take(flags, "--probe-std-floor")
+    if floor is not None:
+        floor = float(floor)
 
         def normalize(self, x, clip=10.0):
             std = np.maximum(np.sqrt(self.var + 1e-8), floor)
@@ -185,14 +191,12 @@ def main() -> None:
 
         ppo_continuous.mlp = mlp_with_layernorm
     for side in ("actor", "critic"):
-        if f"--probe-{side}-sees" in flags:
-            i = flags.index(f"--probe-{side}-sees")
-            see_only(side, int(flags[i + 1]))
-            flags = flags[:i] + flags[i + 2 :]
-    if "--probe-obs-prior" in flags:
-        i = flags.index("--probe-obs-prior")
-        prior = float(flags[i + 1])
-        flags = flags[:i] + flags[i + 2 :]
+        n, flags = take(flags, f"--probe-{side}-sees")
+        if n is not None:
+            see_only(side, int(n))
+    prior, flags = take(flags, "--probe-obs-prior")
+    if prior is not None:
+        prior = float(prior)
         plain_init = ppo_continuous.RunningMeanStd.__init__
 
         def init_with_prior(self, shape=()):
@@ -201,10 +205,9 @@ def main() -> None:
                 self.count = prior
 
         ppo_continuous.RunningMeanStd.__init__ = init_with_prior
-    if "--probe-adam-eps" in flags:
-        i = flags.index("--probe-adam-eps")
-        eps = float(flags[i + 1])
-        flags = flags[:i] + flags[i + 2 :]
+    eps, flags = take(flags, "--probe-adam-eps")
+    if eps is not None:
+        eps = float(eps)
         adam = torch.optim.Adam
 
         def adam_with_eps(params, lr, **kwargs):
