@@ -12,7 +12,9 @@ which feeds the actor (the critic) only the first N observation features, and `-
 instead of the script's 1e-5, and `--probe-obs-prior N`, which starts the observation statistics from N
 observations of mean 0 and variance 1 instead of the script's 1e-4, so a feature's std leaves 1 only as its
 data outweighs them, and `--probe-actor-std-floor F`, which gives the actor each feature divided by max(its std,
-F), the critic the script's normalized observation. The changes the script's flags make need no probe.
+F), the critic the script's normalized observation, and `--probe-sparse-floor F`, which divides by max(std, F)
+the features that are exactly 0 in most of the observations seen so far (a contact force), the others by their
+std. The changes the script's flags make need no probe.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
 episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table. The env
 Ant-v5-nocfrc in a file's name stands for Ant-v5 with NO_CONTACT_FORCES, the flag that leaves them out.
@@ -59,6 +61,10 @@ CHANGES = {
         "--probe-critic-sees 27",
     ),
     "adameps1e-3": ("Adam's eps 1e-3, not 1e-5", "--probe-adam-eps 1e-3"),
+    "sparsefloor1": (
+        "features exactly 0 in most observations divided by max(std, 1), the others by std",
+        "--probe-sparse-floor 1",
+    ),
     "actorfloor1": (
         "the actor's features divided by max(std, 1), the critic's by std",
         "--probe-actor-std-floor 1",
@@ -189,6 +195,27 @@ def floor_for_the_actor(floor: float) -> None:
     ppo_continuous.Agent.__init__ = init
 
 
+def floor_the_sparse_features(floor: float) -> None:
+    """Observation features exactly 0 in most observations so far are divided by max(std, floor), the rest by std."""
+    plain_update = ppo_continuous.RunningMeanStd.update
+
+    def update(self, x):
+        plain_update(self, x)
+        if self.mean.shape != ():  # the observations' statistics, not the reward scaler's
+            self.nonzero = getattr(self, "nonzero", 0) + (x != 0).sum(axis=0)
+            self.seen = getattr(self, "seen", 0) + x.shape[0]
+
+    def normalize(self, x, clip=10.0):
+        std = np.sqrt(self.var + 1e-8)
+        if hasattr(self, "nonzero"):
+            sparse = self.nonzero < 0.5 * self.seen
+            std = np.where(sparse, np.maximum(std, floor), std)
+        return np.clip((x - self.mean) / std, -clip, clip)
+
+    ppo_continuous.RunningMeanStd.update = update
+    ppo_continuous.RunningMeanStd.normalize = normalize
+
+
 def take(flags: list[str], name: str) -> tuple[str | None, list[str]]:
     """The value that follows `name` in `flags`, and the flags without the two; None and `flags` where it is absent."""
     if name not in flags:
@@ -243,6 +270,9 @@ def main() -> None:
                 self.count = prior
 
         ppo_continuous.RunningMeanStd.__init__ = init_with_prior
+    sparse_floor, flags = take(flags, "--probe-sparse-floor")
+    if sparse_floor is not None:
+        floor_the_sparse_features(float(sparse_floor))
     actor_floor, flags = take(flags, "--probe-actor-std-floor")
     if actor_floor is not None:
         floor_for_the_actor(float(actor_floor))
