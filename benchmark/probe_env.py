@@ -203,12 +203,11 @@ def floor_the_sparse_features(floor: float) -> None:
         plain_update(self, x)
         if self.mean.shape != ():  # the observations' statistics, not the reward scaler's
             self.nonzero = getattr(self, "nonzero", 0) + (x != 0).sum(axis=0)
-            self.seen = getattr(self, "seen", 0) + x.shape[0]
 
     def normalize(self, x, clip=10.0):
         std = np.sqrt(self.var + 1e-8)
         if hasattr(self, "nonzero"):
-            sparse = self.nonzero < 0.5 * self.seen
+            sparse = self.nonzero < 0.5 * self.count  # the count holds a prior of 1e-4: a tie is sparse
             std = np.where(sparse, np.maximum(std, floor), std)
         return np.clip((x - self.mean) / std, -clip, clip)
 
