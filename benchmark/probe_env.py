@@ -11,8 +11,7 @@ after each hidden layer's Linear, before its activation, and `--probe-actor-sees
 which feeds the actor (the critic) only the first N observation features, and `--probe-adam-eps E`, Adam's eps
 instead of the script's 1e-5, and `--probe-obs-prior N`, which starts the observation statistics from N
 observations of mean 0 and variance 1 instead of the script's 1e-4, so a feature's std leaves 1 only as its
-data outweighs them, and `--probe-actor-std-floor F`, which gives the actor each feature divided by max(its std,
-F), the critic the script's normalized observation, and `--probe-sparse-floor F`, which divides by max(std, F)
+data outweighs them, and `--probe-sparse-floor F`, which divides by max(std, F)
 the features that are exactly 0 in most of the observations seen so far (a contact force), the others by their
 std. The changes the script's flags make need no probe.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
@@ -64,10 +63,6 @@ CHANGES = {
     "sparsefloor1": (
         "features exactly 0 in most observations divided by max(std, 1), the others by std",
         "--probe-sparse-floor 1",
-    ),
-    "actorfloor1": (
-        "the actor's features divided by max(std, 1), the critic's by std",
-        "--probe-actor-std-floor 1",
     ),
     "nonormobs-nonormrew": ("`--no-norm-obs --no-norm-reward` (two changes)", "--no-norm-obs --no-norm-reward"),
     "sb3recipe": (
@@ -162,39 +157,6 @@ def see_only(side: str, n: int) -> None:
     ppo_continuous.Agent.__init__ = init
 
 
-class FloorScale(torch.nn.Module):
-    """Rescale normalized features from (x - mean) / std to (x - mean) / max(std, floor), with the running std of
-    `stats`, the observations' RunningMeanStd (a layer the script's plain forward runs as the module it is)."""
-
-    def __init__(self, stats: dict, floor: float):
-        super().__init__()
-        self.stats = stats
-        self.floor = floor
-
-    def forward(self, x):
-        std = np.sqrt(self.stats["rms"].var + 1e-8)
-        return x * torch.as_tensor(std / np.maximum(std, self.floor), dtype=x.dtype, device=x.device)
-
-
-def floor_for_the_actor(floor: float) -> None:
-    """The actor reads the observation divided by max(std, floor) per feature; the critic as the script gives it."""
-    stats = {}
-    plain_rms_init = ppo_continuous.RunningMeanStd.__init__
-    plain_init = ppo_continuous.Agent.__init__
-
-    def rms_init(self, shape=()):
-        plain_rms_init(self, shape)
-        if shape != ():  # the observations' statistics, not the reward scaler's
-            stats["rms"] = self
-
-    def init(self, *args, **kwargs):
-        plain_init(self, *args, **kwargs)
-        self.actor = torch.nn.Sequential(FloorScale(stats, floor), *self.actor)
-
-    ppo_continuous.RunningMeanStd.__init__ = rms_init
-    ppo_continuous.Agent.__init__ = init
-
-
 def floor_the_sparse_features(floor: float) -> None:
     """Observation features exactly 0 in most observations so far are divided by max(std, floor), the rest by std."""
     plain_update = ppo_continuous.RunningMeanStd.update
@@ -272,9 +234,6 @@ def main() -> None:
     sparse_floor, flags = take(flags, "--probe-sparse-floor")
     if sparse_floor is not None:
         floor_the_sparse_features(float(sparse_floor))
-    actor_floor, flags = take(flags, "--probe-actor-std-floor")
-    if actor_floor is not None:
-        floor_for_the_actor(float(actor_floor))
     eps, flags = take(flags, "--probe-adam-eps")
     if eps is not None:
         eps = float(eps)
