@@ -120,8 +120,8 @@ class Args:
     activation: Literal["tanh", "relu"] = "relu"
     """Hidden-layer activation of both networks."""
     norm_obs: bool = True
-    """Normalize observations by a running mean and variance (then clip to +-10);
-    the statistics are saved with the model."""
+    """Normalize observations by a running mean and std, then clip to +-10; a feature that is 0
+    in most rows is never scaled up. The statistics are saved with the model."""
     norm_reward: bool = True
     """Scale rewards by the running std of the discounted return (then clip to +-10);
     the logged returns stay raw."""
@@ -268,12 +268,13 @@ def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
 
 class RunningMeanStd:
     """Mean and variance of everything seen so far, merged batch by batch (Chan et al. 1979),
-    in float64."""
+    in float64; and in how many rows each feature was not exactly 0."""
 
     def __init__(self, shape: tuple[int, ...] = ()):
         self.mean = np.zeros(shape)
         self.var = np.ones(shape)
         self.count = 1e-4  # a tiny prior count: no division by zero, and the first batch rules
+        self.nonzero = np.zeros(shape)
 
     def update(self, x: np.ndarray) -> None:
         n = x.shape[0]
@@ -286,9 +287,15 @@ class RunningMeanStd:
         self.var = merged / total
         self.mean = self.mean + delta * n / total
         self.count = total
+        self.nonzero = self.nonzero + (x != 0).sum(axis=0)
 
     def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
-        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+        std = np.sqrt(self.var + 1e-8)
+        # A feature that is 0 in most rows (a contact force) is never scaled up: divided by its small
+        # std, its rare non-zero values jump to +-clip (Ant-v5 learns half as well: benchmark/results/mujoco-v5-probes).
+        sparse = self.nonzero < 0.5 * self.count
+        std = np.where(sparse, np.maximum(std, 1.0), std)
+        return np.clip((x - self.mean) / std, -clip, clip)
 
 
 class RewardScaler:
@@ -1123,11 +1130,18 @@ def save_checkpoint(path: str, agent, optimizer, args: Args, obs_rms, reward_sca
 
 def rms_state(rms: RunningMeanStd) -> dict:
     """Tensors and floats, so the checkpoint loads with torch.load(weights_only=True) (pitfall 10)."""
-    return {"mean": torch.tensor(rms.mean), "var": torch.tensor(rms.var), "count": float(rms.count)}
+    return {
+        "mean": torch.tensor(rms.mean),
+        "var": torch.tensor(rms.var),
+        "count": float(rms.count),
+        "nonzero": torch.tensor(rms.nonzero),
+    }
 
 
 def load_rms(rms: RunningMeanStd, state: dict) -> RunningMeanStd:
     rms.mean, rms.var, rms.count = state["mean"].numpy(), state["var"].numpy(), float(state["count"])
+    # A checkpoint from before the count of non-zero rows: every feature dense, as it was normalized then.
+    rms.nonzero = state["nonzero"].numpy() if "nonzero" in state else np.full_like(rms.mean, rms.count)
     return rms
 
 

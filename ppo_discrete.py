@@ -111,8 +111,8 @@ class Args:
     activation: Literal["tanh", "relu"] = "tanh"
     """Hidden-layer activation of both networks."""
     norm_obs: bool = False
-    """Normalize observations by a running mean and variance (then clip to +-10);
-    the statistics are saved with the model."""
+    """Normalize observations by a running mean and std, then clip to +-10; a feature that is 0
+    in most rows is never scaled up. The statistics are saved with the model."""
     # Run flags: they change where and how fast a run goes and what it writes, not what it learns.
     device: Literal["auto", "cpu", "cuda", "mps"] = "auto"
     """Torch device. `auto` picks the CPU: for MLPs this small, a GPU spends more time on
@@ -240,12 +240,13 @@ class Agent(nn.Module):
 
 class RunningMeanStd:
     """Mean and variance of everything seen so far, merged batch by batch (Chan et al. 1979),
-    in float64."""
+    in float64; and in how many rows each feature was not exactly 0."""
 
     def __init__(self, shape: tuple[int, ...] = ()):
         self.mean = np.zeros(shape)
         self.var = np.ones(shape)
         self.count = 1e-4  # a tiny prior count: no division by zero, and the first batch rules
+        self.nonzero = np.zeros(shape)
 
     def update(self, x: np.ndarray) -> None:
         n = x.shape[0]
@@ -258,9 +259,15 @@ class RunningMeanStd:
         self.var = merged / total
         self.mean = self.mean + delta * n / total
         self.count = total
+        self.nonzero = self.nonzero + (x != 0).sum(axis=0)
 
     def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
-        return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip)
+        std = np.sqrt(self.var + 1e-8)
+        # A feature that is 0 in most rows (a contact force) is never scaled up: divided by its small
+        # std, its rare non-zero values jump to +-clip (Ant-v5 learns half as well: benchmark/results/mujoco-v5-probes).
+        sparse = self.nonzero < 0.5 * self.count
+        std = np.where(sparse, np.maximum(std, 1.0), std)
+        return np.clip((x - self.mean) / std, -clip, clip)
 
 
 # %% Rollout
@@ -1067,11 +1074,18 @@ def save_checkpoint(path: str, agent, optimizer, args: Args, obs_rms, envs, gene
 
 def rms_state(rms: RunningMeanStd) -> dict:
     """Tensors and floats, so the checkpoint loads with torch.load(weights_only=True) (pitfall 10)."""
-    return {"mean": torch.tensor(rms.mean), "var": torch.tensor(rms.var), "count": float(rms.count)}
+    return {
+        "mean": torch.tensor(rms.mean),
+        "var": torch.tensor(rms.var),
+        "count": float(rms.count),
+        "nonzero": torch.tensor(rms.nonzero),
+    }
 
 
 def load_rms(rms: RunningMeanStd, state: dict) -> RunningMeanStd:
     rms.mean, rms.var, rms.count = state["mean"].numpy(), state["var"].numpy(), float(state["count"])
+    # A checkpoint from before the count of non-zero rows: every feature dense, as it was normalized then.
+    rms.nonzero = state["nonzero"].numpy() if "nonzero" in state else np.full_like(rms.mean, rms.count)
     return rms
 
 

@@ -495,6 +495,30 @@ def test_to_env_action_clips_and_rescales_to_the_bounds():
     envs.close()
 
 
+def test_normalize_never_scales_up_a_feature_that_is_0_in_most_rows(mod):
+    """A feature that is 0 in most rows (a contact force) is divided by max(its std, 1); a dense one by its std,
+    however small, and a sparse one by its std where that exceeds 1. Saved and loaded, the statistics normalize
+    the same; saved without the count of non-zero rows (a checkpoint from before the rule), every feature by its
+    std, as then."""
+    rng = np.random.default_rng(0)
+    dense_small = 0.05 * rng.standard_normal(1000)  # never exactly 0
+    sparse_small = np.where(rng.random(1000) < 0.1, 0.3, 0.0)  # 0 in 90% of the rows
+    sparse_large = np.where(rng.random(1000) < 0.1, 50.0, 0.0)
+    x = np.stack([dense_small, sparse_small, sparse_large], axis=1)
+    rms = mod.RunningMeanStd((3,))
+    for rows in np.array_split(x, 10):
+        rms.update(rows)
+    std = np.sqrt(rms.var + 1e-8)
+    assert std[0] < 0.1 and std[1] < 0.2 and std[2] > 1  # the three cases are the ones named
+    divided = (x - rms.mean) / np.array([std[0], 1.0, std[2]])
+    np.testing.assert_allclose(rms.normalize(x), np.clip(divided, -10, 10))
+    loaded = mod.load_rms(mod.RunningMeanStd(), mod.rms_state(rms))
+    np.testing.assert_array_equal(loaded.normalize(x), rms.normalize(x))
+    before_the_rule = {key: value for key, value in mod.rms_state(rms).items() if key != "nonzero"}
+    old = mod.load_rms(mod.RunningMeanStd(), before_the_rule)
+    np.testing.assert_allclose(old.normalize(x), np.clip((x - rms.mean) / std, -10, 10))
+
+
 def test_normalized_observations_and_scaled_rewards_are_clipped_to_10(mod):
     """RunningMeanStd.normalize and the reward scaler clip to +-10: an observation or a reward far outside what
     came before (Spike-v0's 150th step) is stored as exactly 10, the values around it unclipped."""
