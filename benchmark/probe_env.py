@@ -6,14 +6,16 @@ Usage:
 
 The first argument is an env id; after `--` come ppo_continuous.py's own flags, and `--probe-obs-clip C`, which
 clips normalized observations to +-C instead of the script's 10, and `--probe-std-floor F`, which divides each
-observation feature by max(its running std, F), not by its std, and `--probe-layernorm`, which puts a LayerNorm
+observation feature by max(its running std, F) whether it is sparse or not (F = 0: by its std, as the defaults did
+before their sparse rule), and `--probe-layernorm`, which puts a LayerNorm
 after each hidden layer's Linear, before its activation, and `--probe-actor-sees N` (`--probe-critic-sees N`),
 which feeds the actor (the critic) only the first N observation features, and `--probe-adam-eps E`, Adam's eps
 instead of the script's 1e-5, and `--probe-obs-prior N`, which starts the observation statistics from N
 observations of mean 0 and variance 1 instead of the script's 1e-4, so a feature's std leaves 1 only as its
-data outweighs them, and `--probe-sparse-floor F`, which divides by max(std, F)
-the features that are exactly 0 in most of the observations seen so far (a contact force), the others by their
-std. The changes the script's flags make need no probe.
+data outweighs them, and `--probe-sparse-floor F`, which divides the features that are exactly 0 in most of the
+observations seen so far (a contact force) by max(std, F), not by the script's max(std, 1). The changes the
+script's flags make need no probe. The rows made before the script took the sparse rule (2026-12-22) name the
+defaults of then: `ppo_continuous` there is `--probe-std-floor 0` today, `sparsefloor1` the defaults.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
 episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table. The env
 Ant-v5-nocfrc in a file's name stands for Ant-v5 with NO_CONTACT_FORCES, the flag that leaves them out.
@@ -158,22 +160,15 @@ def see_only(side: str, n: int) -> None:
 
 
 def floor_the_sparse_features(floor: float) -> None:
-    """Observation features exactly 0 in most observations so far are divided by max(std, floor), the rest by std."""
-    plain_update = ppo_continuous.RunningMeanStd.update
-
-    def update(self, x):
-        plain_update(self, x)
-        if self.mean.shape != ():  # the observations' statistics, not the reward scaler's
-            self.nonzero = getattr(self, "nonzero", 0) + (x != 0).sum(axis=0)
+    """Observation features exactly 0 in most observations so far (the script counts them) are divided by
+    max(std, floor), the rest by std."""
 
     def normalize(self, x, clip=10.0):
         std = np.sqrt(self.var + 1e-8)
-        if hasattr(self, "nonzero"):
-            sparse = self.nonzero < 0.5 * self.count  # the count holds a prior of 1e-4: a tie is sparse
-            std = np.where(sparse, np.maximum(std, floor), std)
+        sparse = self.nonzero < 0.5 * self.count
+        std = np.where(sparse, np.maximum(std, floor), std)
         return np.clip((x - self.mean) / std, -clip, clip)
 
-    ppo_continuous.RunningMeanStd.update = update
     ppo_continuous.RunningMeanStd.normalize = normalize
 
 
