@@ -35,9 +35,11 @@ import ppo_continuous  # noqa: E402
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "mujoco-v5-probes")
 RUN = "python ppo_continuous.py --env {env} --total-timesteps 1000000 --seed {seed}"
 PROBE = "python benchmark/probe_env.py {env} -- --total-timesteps 1000000 --seed {seed}"
+BEFORE_THE_RULE = "none (the defaults before the sparse rule)"
 # <exp-name>: (the change from the defaults, or None to show the flags; the flags that make it)
 CHANGES = {
-    "ppo_continuous": ("none (the defaults)", ""),
+    # The defaults until the sparse rule (commit 67efc17): --probe-std-floor 0 gives them today, byte for byte.
+    "ppo_continuous": (BEFORE_THE_RULE, "--probe-std-floor 0"),
     "tanh": (None, "--activation tanh"),
     "obsclip5": ("normalized observations clipped to +-5, not 10", "--probe-obs-clip 5"),
     "nonormobs": (None, "--no-norm-obs"),
@@ -63,8 +65,12 @@ CHANGES = {
     ),
     "adameps1e-3": ("Adam's eps 1e-3, not 1e-5", "--probe-adam-eps 1e-3"),
     "sparsefloor1": (
-        "features exactly 0 in most observations divided by max(std, 1), the others by std",
+        "features exactly 0 in most observations divided by max(std, 1), the others by std: the defaults since",
         "--probe-sparse-floor 1",
+    ),
+    "sparsefloor10": (
+        "features exactly 0 in most observations divided by max(std, 10), the others by std",
+        "--probe-sparse-floor 10",
     ),
     "nonormobs-nonormrew": ("`--no-norm-obs --no-norm-reward` (two changes)", "--no-norm-obs --no-norm-reward"),
     "sb3recipe": (
@@ -87,13 +93,10 @@ def describe(env: str, exp_name: str) -> tuple[str, str]:
     """The change a run <env>__<exp-name> makes from the defaults, and the command that makes it."""
     change, flags = CHANGES[exp_name]
     change = change or f"`{flags}`"
-    if env.endswith("-nocfrc"):
-        change = (
-            "contact forces left out of the observation (v4's)"
-            if not flags
-            else f"contact forces left out, and {change}"
-        )
-        flags = f"{NO_CONTACT_FORCES} {flags}".strip()
+    if env.endswith("-nocfrc") and exp_name == "ppo_continuous":  # no sparse feature left: the rule changes nothing
+        change, flags = "contact forces left out of the observation (v4's)", NO_CONTACT_FORCES
+    elif env.endswith("-nocfrc"):
+        change, flags = f"contact forces left out, and {change}", f"{NO_CONTACT_FORCES} {flags}"
     command = PROBE if "--probe-" in flags else RUN
     return change, command + (f" {flags}" if flags else "")
 
@@ -118,12 +121,14 @@ def write_table() -> None:
         at_half, at_end = last_100(episodes, 500_000), last_100(episodes, 1_000_000)
         shown = env.replace("-nocfrc", "")
         rows.append((shown, change, seed, at_half, at_end, f"{length:,.0f}", command.format(env=shown, seed=seed)))
-    rows.sort(key=lambda r: (r[0], r[1] != "none (the defaults)", r[1], int(r[2])))
+    rows.sort(key=lambda r: (r[0], r[1] != BEFORE_THE_RULE, r[1], int(r[2])))
     lines = [
         "# Ant-v5 and Humanoid-v5 probes: one change from the continuous defaults at a time (and its side effects)",
         "",
         "Training returns (raw, stochastic policy) of runs made for 1M steps (the learning rate anneals over 1M); a",
         "dash at 1M: the run was stopped at 500k, where the probes already part. What they mean: NOTES.md.",
+        "Each row changes one thing from the defaults before the sparse rule of issue 35 (commit 67efc17), and its",
+        "command reproduces it there; the rows of those defaults and of a sparse floor reproduce on either side.",
         "Made by `python benchmark/probe_env.py --table` from the CSVs in episodes/.",
         "",
         "| env | change from the defaults | seed | last-100 return at 500k | at 1M | episode length | command |",
