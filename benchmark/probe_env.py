@@ -65,7 +65,7 @@ CHANGES = {
     ),
     "adameps1e-3": ("Adam's eps 1e-3, not 1e-5", "--probe-adam-eps 1e-3"),
     "sparsefloor1": (
-        "features exactly 0 in most observations divided by max(std, 1), the others by std: the defaults since",
+        "features exactly 0 in most observations divided by max(std, 1), the others by std (today's defaults)",
         "--probe-sparse-floor 1",
     ),
     "sparsefloor10": (
