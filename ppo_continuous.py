@@ -292,7 +292,8 @@ class RunningMeanStd:
     def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
         std = np.sqrt(self.var + 1e-8)
         # A feature that is 0 in most rows (a contact force) is never scaled up: divided by its small
-        # std, its rare non-zero values jump to +-clip (Ant-v5 learns half as well: benchmark/results/mujoco-v5-probes).
+        # std, its rare non-zero values jump to +-clip, and Ant-v5 learns half as well
+        # (benchmark/results/mujoco-v5-probes/NOTES.md).
         sparse = self.nonzero < 0.5 * self.count
         std = np.where(sparse, np.maximum(std, 1.0), std)
         return np.clip((x - self.mean) / std, -clip, clip)
