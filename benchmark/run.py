@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -410,7 +411,7 @@ def plot_defaults_grid(results: str) -> str:
 PEERS = "peers"
 README_HEADER = (
     "| env | budget | seeds, ours / SB3 | ours: training | ours: eval | SB3 + zoo: training | SB3 + zoo: eval | "
-    "SPS, ours / SB3 |"
+    "SPS, ours / SB3 | minutes a run, ours / SB3 |"
 )
 MISSING = "—"  # a cell whose runs have not been made
 
@@ -457,6 +458,21 @@ def budget_cell(s: dict) -> str:
     return f"{steps // 1_000_000}M" if steps % 1_000_000 == 0 else f"{steps // 1000}k"
 
 
+def side_by_side(ours: dict, peer: dict | None, cell: Callable[[dict], str]) -> str:
+    """`ours / peer`: `cell` of the mean run (the mean of each field over seeds) of each side."""
+    sides = [ours] + ([peer] if peer else [])
+    means = [{key: np.mean([r[key] for r in s["runs"]]) for key in ("sps", "wall_s")} for s in sides]
+    return " / ".join([cell(m) for m in means] + ([] if peer else [MISSING]))
+
+
+def sps(run: dict) -> str:
+    return f"{run['sps']:,.0f}"
+
+
+def minutes(run: dict) -> str:
+    return f"{run['wall_s'] / 60:.1f}"
+
+
 def readme_table(results: str) -> str:
     """README.md's results table, from the committed results.json files: a row per experiment of GRID_SUITES, ours
     and the peer's side by side (the peer has no run with `--env-kwargs`)."""
@@ -471,10 +487,9 @@ def readme_table(results: str) -> str:
             label = s["env"] + (f" `--env-kwargs {kwargs.group(1).strip()}`" if kwargs else "")
             peer = None if kwargs else peers.get(name)
             n_peer = len(peer["runs"]) if peer else 0
-            sps = f"{np.mean([r['sps'] for r in s['runs']]):,.0f} / "
-            sps += f"{np.mean([r['sps'] for r in peer['runs']]):,.0f}" if peer else MISSING
             cells = [label, budget_cell(s), f"{len(s['runs'])} / {n_peer}", training_cell(s), eval_cell(s)]
-            cells += [training_cell(peer), eval_cell(peer), sps]
+            cells += [training_cell(peer), eval_cell(peer)]
+            cells += [side_by_side(s, peer, sps), side_by_side(s, peer, minutes)]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
