@@ -458,19 +458,10 @@ def budget_cell(s: dict) -> str:
     return f"{steps // 1_000_000}M" if steps % 1_000_000 == 0 else f"{steps // 1000}k"
 
 
-def side_by_side(ours: dict, peer: dict | None, cell: Callable[[dict], str]) -> str:
-    """`ours / peer`: `cell` of the mean run (the mean of each field over seeds) of each side."""
-    sides = [ours] + ([peer] if peer else [])
-    means = [{key: np.mean([r[key] for r in s["runs"]]) for key in ("sps", "wall_s")} for s in sides]
-    return " / ".join([cell(m) for m in means] + ([] if peer else [MISSING]))
-
-
-def sps(run: dict) -> str:
-    return f"{run['sps']:,.0f}"
-
-
-def minutes(run: dict) -> str:
-    return f"{run['wall_s'] / 60:.1f}"
+def side_by_side(ours: dict, peer: dict | None, value: Callable[[dict], float], fmt: str) -> str:
+    """`ours / peer`: the mean over each side's runs of `value(run)`, formatted by `fmt` (no peer run: a dash)."""
+    means = [fmt.format(np.mean([value(r) for r in side["runs"]])) if side else MISSING for side in (ours, peer)]
+    return " / ".join(means)
 
 
 def readme_table(results: str) -> str:
@@ -489,7 +480,8 @@ def readme_table(results: str) -> str:
             n_peer = len(peer["runs"]) if peer else 0
             cells = [label, budget_cell(s), f"{len(s['runs'])} / {n_peer}", training_cell(s), eval_cell(s)]
             cells += [training_cell(peer), eval_cell(peer)]
-            cells += [side_by_side(s, peer, sps), side_by_side(s, peer, minutes)]
+            cells += [side_by_side(s, peer, lambda r: r["sps"], "{:,.0f}")]
+            cells += [side_by_side(s, peer, lambda r: r["wall_s"] / 60, "{:.1f}")]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
