@@ -122,7 +122,7 @@ def check_results_table(readme: str, results: str) -> None:
     experiments = committed_experiments(results)
     rows = results_table(readme)
     assert sorted(r[0] for r in rows) == sorted(experiments), "README's results table: one row per suite env"
-    for env, budget, seeds, ours, ours_eval, peer_training, peer_eval, *_ in rows:  # speed: the table check below
+    for env, budget, seeds, ours, ours_eval, peer_training, peer_eval, *_ in rows:  # speed cells: the table check below
         exp, peer = experiments[env]
         n_peer = len(peer["runs"]) if peer else 0
         assert seeds == f"{len(exp['runs'])} / {n_peer}", f"README: {env} seeds {seeds}"
