@@ -15,6 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 
+import ppo_discrete
 from conftest import ROOT, Worker, require_module, through_an_outage
 
 try:
@@ -147,9 +148,10 @@ def test_two_workers_share_a_journal(tmp_path):
     assert not run_dirs(tmp_path)
     assert "--learning-rate 1 is outside the searched 0.0001 to 0.003: it runs with 0.003" in a.text() + b.text()
     trials = study.get_trials()
-    first = [{"learning-rate": 0.0025, "num-minibatches": "32"}, {"learning-rate": 0.003, "num-minibatches": "2"}]
+    rate = ppo_discrete.Args().learning_rate
+    first = [{"learning-rate": rate, "num-minibatches": "32"}, {"learning-rate": 0.003, "num-minibatches": "2"}]
     assert [t.params for t in trials[:2]] == first  # ppo_discrete.py's defaults, then the flag set
-    assert trials[0].user_attrs["flags"] == "--learning-rate 0.0025 --num-minibatches 32"
+    assert trials[0].user_attrs["flags"] == f"--learning-rate {rate} --num-minibatches 32"
     assert trials[2:] and all(t.params not in first for t in trials[2:])  # sampled
     again = subprocess.run([sys.executable, TUNE, *args], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert again.returncode == 0 and "this worker is done" in again.stdout, again.stderr

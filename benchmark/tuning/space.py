@@ -223,7 +223,7 @@ def fit_minibatches(flags: list[str]) -> list[str]:
 
 
 def script_defaults(script: str) -> dict:
-    """The script's flags and their defaults, {"learning-rate": 0.0025, "hidden-sizes": [64, 64], ...}, from its
+    """The script's flags and their defaults, {"learning-rate": 0.0015, "hidden-sizes": [64, 64], ...}, from its
     Args dataclass, in a process of its own (the script imports torch, which the worker does not need)."""
     code = (
         "import dataclasses, json, sys; m = __import__(sys.argv[1]); "
