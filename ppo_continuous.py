@@ -104,7 +104,7 @@ class Args:
     clip_vloss: bool = False
     """Also clip the value update to `clip_coef` around the rollout's value predictions."""
     ent_coef: float = 0.0
-    """Entropy bonus coefficient (c2 in the paper). Typical: 0 to 0.01."""
+    """Entropy bonus coefficient (c2 in the paper). Typical: 0 to 0.02."""
     anneal_ent: bool = True
     """Decay `ent_coef` linearly to 0 over `total_timesteps`, like `anneal_lr`:
     explore early, act surely late."""

@@ -75,7 +75,7 @@ class Args:
     """Parallel environments: a rollout collects `num_envs * num_steps` transitions."""
     num_steps: int = 128
     """Steps each env takes per rollout (the horizon T of the paper). Typical: 16 to 2048."""
-    learning_rate: float = 2.5e-3
+    learning_rate: float = 1.5e-3
     """Adam learning rate, shared by actor and critic. Typical: 1e-4 to 3e-3."""
     anneal_lr: bool = True
     """Decay the learning rate linearly to 0 over `total_timesteps`."""
@@ -94,8 +94,8 @@ class Args:
     Typical: 0.1 to 0.3."""
     clip_vloss: bool = False
     """Also clip the value update to `clip_coef` around the rollout's value predictions."""
-    ent_coef: float = 0.01
-    """Entropy bonus coefficient (c2 in the paper). Typical: 0 to 0.01."""
+    ent_coef: float = 0.02
+    """Entropy bonus coefficient (c2 in the paper). Typical: 0 to 0.02."""
     anneal_ent: bool = True
     """Decay `ent_coef` linearly to 0 over `total_timesteps`, like `anneal_lr`:
     explore early, act surely late."""

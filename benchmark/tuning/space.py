@@ -25,7 +25,7 @@ OWN_FLAGS = {"env", "seed", "total-timesteps", "eval-episodes", "log-dir", "targ
 # minibatches hold 16 rows or more (checked too).
 DEFAULT_SPACES = {
     "ppo_discrete.py": [
-        "learning-rate=loguniform:1e-4:1e-2",  # 2.5e-3
+        "learning-rate=loguniform:1e-4:1e-2",  # 1.5e-3
         "num-envs=choice:4,8,16",  # 8
         "num-steps=choice:128,256,512",  # 128
         "update-epochs=int:2:12",  # 8
@@ -33,7 +33,7 @@ DEFAULT_SPACES = {
         "gamma=log1m:0.98:0.9995",  # 0.999
         "gae-lambda=float:0.8:1.0",  # 0.97
         "clip-coef=float:0.1:0.4",  # 0.2
-        "ent-coef=loguniform:1e-5:0.05",  # 0.01 (annealed to 0 by --anneal-ent, the default)
+        "ent-coef=loguniform:1e-5:0.05",  # 0.02 (annealed to 0 by --anneal-ent, the default)
         "vf-coef=float:0.25:1.0",  # 0.5
         "hidden-width=choice:32,64,128,256",  # 64 64
     ],
@@ -223,7 +223,7 @@ def fit_minibatches(flags: list[str]) -> list[str]:
 
 
 def script_defaults(script: str) -> dict:
-    """The script's flags and their defaults, {"learning-rate": 0.0025, "hidden-sizes": [64, 64], ...}, from its
+    """The script's flags and their defaults, {"learning-rate": 0.0015, "hidden-sizes": [64, 64], ...}, from its
     Args dataclass, in a process of its own (the script imports torch, which the worker does not need)."""
     code = (
         "import dataclasses, json, sys; m = __import__(sys.argv[1]); "
