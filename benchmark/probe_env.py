@@ -55,6 +55,7 @@ CHANGES = {
     "nonormobs-logstd-1": ("`--no-norm-obs --init-log-std -1` (two changes)", "--no-norm-obs --init-log-std -1"),
     "logstd-1-ent0.01": ("`--init-log-std -1 --ent-coef 0.01` (two changes)", "--init-log-std -1 --ent-coef 0.01"),
     "nonormrew": (None, "--no-norm-reward"),
+    "lambda0.9": ("`--gae-lambda 0.9`, from today's defaults (the sparse rule)", "--gae-lambda 0.9"),
     "actor27": (
         "the actor sees the first 27 features, not the contact forces; the critic sees all",
         "--probe-actor-sees 27",
@@ -128,7 +129,8 @@ def write_table() -> None:
         "Training returns (raw, stochastic policy) of runs made for 1M steps (the learning rate anneals over 1M); a",
         "dash at 1M: the run was stopped at 500k, where the probes already part. What they mean: NOTES.md.",
         "Each row changes one thing from the defaults before the sparse rule of issue 35 (commit 67efc17), and its",
-        "command reproduces it there; the rows of those defaults and of a sparse floor reproduce on either side.",
+        "command reproduces it there (a row that says \"from today's defaults\" reproduces on today's script); the",
+        "rows of those defaults and of a sparse floor reproduce on either side.",
         "Made by `python benchmark/probe_env.py --table` from the CSVs in episodes/.",
         "",
         "| env | change from the defaults | seed | last-100 return at 500k | at 1M | episode length | command |",
