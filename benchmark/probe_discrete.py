@@ -20,14 +20,17 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import ppo_discrete  # noqa: E402
 
 
-def recompute_advantages_each_epoch() -> None:
-    """Run the script's update one epoch at a time, with fresh advantages before each epoch after the first."""
-    plain_collect = ppo_discrete.collect_rollout
-    plain_update = ppo_discrete.ppo_update
+def recompute_advantages_each_epoch(script) -> None:
+    """Run the update of `script` (ppo_discrete or ppo_continuous, the module) one epoch at a time, with fresh
+    advantages before each epoch after the first."""
+    plain_collect = script.collect_rollout
+    plain_update = script.ppo_update
     last = {}
 
-    def collect(envs, agent, next_obs, autoreset, num_steps, device, obs_rms=None):
-        rollout, next_obs, autoreset = plain_collect(envs, agent, next_obs, autoreset, num_steps, device, obs_rms)
+    def collect(envs, agent, next_obs, autoreset, num_steps, device, obs_rms=None, *more):  # more: a reward scaler
+        rollout, next_obs, autoreset = plain_collect(
+            envs, agent, next_obs, autoreset, num_steps, device, obs_rms, *more
+        )
         final = next_obs if obs_rms is None else obs_rms.normalize(next_obs)
         last["rollout"] = rollout
         last["final_obs"] = torch.as_tensor(final, dtype=torch.float32, device=device)[None]
@@ -42,7 +45,7 @@ def recompute_advantages_each_epoch() -> None:
                 with torch.no_grad():
                     values = agent.value(rollout["obs"])
                     next_values = torch.cat([values[1:], agent.value(last["final_obs"])])
-                advantages, returns = ppo_discrete.compute_gae(
+                advantages, returns = script.compute_gae(
                     rollout["rewards"],
                     values,
                     next_values,
@@ -51,11 +54,11 @@ def recompute_advantages_each_epoch() -> None:
                     args.gamma,
                     args.gae_lambda,
                 )
-                fresh = ppo_discrete.flatten_valid(rollout, advantages, returns)
+                fresh = script.flatten_valid(rollout, advantages, returns)
                 # The rollout's log-probabilities and values stay: the ratio and the value clip are taken to them.
                 batch = {**batch, "advantages": fresh["advantages"], "returns": fresh["returns"]}
             results.append(plain_update(agent, optimizer, batch, generator, one_epoch, ent_coef))
-        return ppo_discrete.UpdateResult(
+        return script.UpdateResult(
             logratios=[r for result in results for r in result["logratios"]],
             grad_steps=sum(result["grad_steps"] for result in results),
             policy_loss=results[-1]["policy_loss"],
@@ -63,8 +66,8 @@ def recompute_advantages_each_epoch() -> None:
             entropy=results[-1]["entropy"],
         )
 
-    ppo_discrete.collect_rollout = collect
-    ppo_discrete.ppo_update = update
+    script.collect_rollout = collect
+    script.ppo_update = update
 
 
 def main() -> None:
@@ -73,7 +76,7 @@ def main() -> None:
     env_id, flags = sys.argv[1], sys.argv[3:]
     if "--probe-recompute-adv" in flags:
         flags.remove("--probe-recompute-adv")
-        recompute_advantages_each_epoch()
+        recompute_advantages_each_epoch(ppo_discrete)
     sys.argv = ["ppo_discrete.py", "--env", env_id, *flags]
     ppo_discrete.main()
 

@@ -13,9 +13,11 @@ which feeds the actor (the critic) only the first N observation features, and `-
 instead of the script's 1e-5, and `--probe-obs-prior N`, which starts the observation statistics from N
 observations of mean 0 and variance 1 instead of the script's 1e-4, so a feature's std leaves 1 only as its
 data outweighs them, and `--probe-sparse-floor F`, which divides the features that are exactly 0 in most of the
-observations seen so far (a contact force) by max(std, F), not by the script's max(std, 1). The changes the
-script's flags make need no probe. The rows made before the script took the sparse rule (2026-12-22) name the
-defaults of then: `ppo_continuous` there is `--probe-std-floor 0` today, `sparsefloor1` the defaults.
+observations seen so far (a contact force) by max(std, F), not by the script's max(std, 1), and
+`--probe-recompute-adv`, probe_discrete.py's: fresh values and advantages before each epoch after the first.
+The changes the script's flags make need no probe. The rows made before the script took the sparse rule
+(2026-12-22) name the defaults of then: `ppo_continuous` there is `--probe-std-floor 0` today, `sparsefloor1` the
+defaults.
 The runs and their table are in benchmark/results/mujoco-v5-probes/: copy a finished run's episodes.csv to its
 episodes/<env>__<exp-name>__<seed>.csv, name the probe in CHANGES, then write the table with --table. The env
 Ant-v5-nocfrc in a file's name stands for Ant-v5 with NO_CONTACT_FORCES, the flag that leaves them out.
@@ -30,6 +32,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from probe_discrete import recompute_advantages_each_epoch  # noqa: E402
+
 import ppo_continuous  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "mujoco-v5-probes")
@@ -56,6 +60,10 @@ CHANGES = {
     "logstd-1-ent0.01": ("`--init-log-std -1 --ent-coef 0.01` (two changes)", "--init-log-std -1 --ent-coef 0.01"),
     "nonormrew": (None, "--no-norm-reward"),
     "lambda0.9": ("`--gae-lambda 0.9`, from today's defaults (the sparse rule)", "--gae-lambda 0.9"),
+    "lambda0.9-recompute": (
+        "`--gae-lambda 0.9`, and values and advantages recomputed before each epoch, from today's defaults",
+        "--gae-lambda 0.9 --probe-recompute-adv",
+    ),
     "actor27": (
         "the actor sees the first 27 features, not the contact forces; the critic sees all",
         "--probe-actor-sees 27",
@@ -245,6 +253,9 @@ def main() -> None:
             return adam(params, lr, **{**kwargs, "eps": eps})
 
         torch.optim.Adam = adam_with_eps
+    if "--probe-recompute-adv" in flags:
+        flags.remove("--probe-recompute-adv")
+        recompute_advantages_each_epoch(ppo_continuous)
     sys.argv = ["ppo_continuous.py", "--env", env_id, *flags]
     ppo_continuous.main()
 
