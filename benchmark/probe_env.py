@@ -132,7 +132,7 @@ def write_table() -> None:
         rows.append((shown, change, seed, at_half, at_end, f"{length:,.0f}", command.format(env=shown, seed=seed)))
     rows.sort(key=lambda r: (r[0], r[1] != BEFORE_THE_RULE, r[1], int(r[2])))
     lines = [
-        "# Ant-v5 and Humanoid-v5 probes: one change from the continuous defaults at a time (and its side effects)",
+        "# MuJoCo v5 probes, Ant-v5 most: one change from the continuous defaults at a time (and its side effects)",
         "",
         "Training returns (raw, stochastic policy) of runs made for 1M steps (the learning rate anneals over 1M); a",
         "dash at 1M: the run was stopped at 500k, where the probes already part. What they mean: NOTES.md.",
