@@ -90,7 +90,7 @@ class Args:
     """Decay the learning rate linearly to 0 over `total_timesteps`."""
     gamma: float = 0.995
     """Discount factor. Typical: 0.9 (short-horizon control) to 0.999."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = 0.9
     """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, noisy)."""
     num_minibatches: int = 32
     """Minibatches per epoch; must divide `num_envs * num_steps`."""

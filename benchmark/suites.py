@@ -164,7 +164,7 @@ def peers_suite(seeds: int | None) -> list[Experiment]:
 # can be compared on envs nobody tuned either on.
 OLD_CONTINUOUS = (
     "--num-envs 8 --num-steps 128 --num-minibatches 16 --update-epochs 10 --learning-rate 1e-3 --gamma 0.95 "
-    "--hidden-sizes 64 64 --activation tanh --init-log-std 0"
+    "--gae-lambda 0.95 --hidden-sizes 64 64 --activation tanh --init-log-std 0"
 ).split()
 # ppo_discrete.py's defaults until the study of issue 17 replaced them, every flag that study searched.
 OLD_DISCRETE = (

@@ -23,9 +23,9 @@ def test_cartpole_learns(tmp_path):
 
 
 def test_pendulum_learns(tmp_path):
-    """R20 at 40,960 steps (20 iterations; a suite run that reached -200 sooner counts with its R20 then): -758
-    to -187 over the suite's 10 seeds, median -222 (seed 1 ends at -207 on one machine, -549 on another); the
-    first 20 episodes' mean: -1,344 to -1,116; the gain between the two: 457 to 1,085."""
+    """R20 at 40,960 steps (20 iterations; a suite run that reached -200 sooner counts with its R20 then): -737
+    to -180 over the suite's 10 seeds, median -333 (seed 1 ends at -540 on the machine that ran the suite); the
+    first 20 episodes' mean: -1,346 to -1,110; the gain between the two: 474 to 1,018."""
     mod = SCRIPTS["continuous"]
     result = mod.train(mod.Args(total_timesteps=40_960, log_dir=str(tmp_path), eval_episodes=0))
     returns = returns_of(result["run_dir"])
