@@ -199,6 +199,17 @@ def beyond_suite(seeds: int | None) -> list[Experiment]:
     return exps
 
 
+def fresh_suite(seeds: int | None) -> list[Experiment]:
+    """The continuous experiments of the defaults and mujoco suites again, on the seeds that follow theirs: seeds
+    no choice of ppo_continuous.py's defaults looked at, where the bars of benchmark/README.md are judged."""
+    ours = defaults_suite(None) + mujoco_suite(None)
+    return [
+        dataclasses.replace(e, seeds=seeds or e.seeds, first_seed=e.first_seed + e.seeds)
+        for e in ours
+        if e.script == "ppo_continuous.py"
+    ]
+
+
 # Small enough to run in seconds: the end-to-end test of this file, not a benchmark.
 TINY = (
     "--num-envs 2 --num-steps 64 --num-minibatches 2 --update-epochs 2 --hidden-sizes 16 16 --total-timesteps 2048"
@@ -221,6 +232,7 @@ def suite(name: str, seeds: int | None) -> list[Experiment]:
         "mujoco": mujoco_suite,
         "peers": peers_suite,
         "beyond": beyond_suite,
+        "fresh": fresh_suite,
         "tiny": tiny_suite,
     }
     return suites[name](seeds)

@@ -91,6 +91,23 @@ def test_report_suite_spells_out_what_the_report_fixed():
         assert args.update_epochs == epochs[exp.name.split("_")[0]], exp.name
 
 
+def test_fresh_suite_is_the_continuous_experiments_on_seeds_no_other_suite_ran():
+    """--suite fresh, where the continuous bars are judged: each continuous experiment of the defaults and mujoco
+    suites, with its env, flags and number of seeds, on seeds that no other suite runs its env on (the tiny suite,
+    a 2,048-step smoke test, aside)."""
+    ours = [e for e in bench.suite("defaults", None) + bench.suite("mujoco", None) if e.script == "ppo_continuous.py"]
+    fresh = {e.name: e for e in bench.suite("fresh", None)}
+    assert sorted(fresh) == sorted(e.name for e in ours)
+    every_seed = {e.env: set() for e in ours}
+    for name in ("report", "defaults", "mujoco", "peers", "beyond"):
+        for e in bench.suite(name, None):
+            every_seed.setdefault(e.env, set()).update(e.seed_list)
+    for e in ours:
+        twin = fresh[e.name]
+        assert (twin.script, twin.env, twin.flags, twin.seeds) == (e.script, e.env, e.flags, e.seeds), e.name
+        assert not set(twin.seed_list) & every_seed[e.env], e.name
+
+
 def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
     """benchmark/run.py as documented, on its tiny suite (CartPole on seeds 1-2, Pendulum on 11), into --results: first
     `--only cartpole` (only its runs happen), then the whole suite (the finished runs are skipped, not redone), then
