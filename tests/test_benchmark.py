@@ -98,7 +98,7 @@ def test_fresh_suite_is_the_continuous_experiments_on_seeds_no_other_suite_ran()
     ours = [e for e in bench.suite("defaults", None) + bench.suite("mujoco", None) if e.script == "ppo_continuous.py"]
     fresh = {e.name: e for e in bench.suite("fresh", None)}
     assert sorted(fresh) == sorted(e.name for e in ours)
-    every_seed = {e.env: set() for e in ours}
+    every_seed = {}
     for name in ("report", "defaults", "mujoco", "peers", "beyond"):
         for e in bench.suite(name, None):
             every_seed.setdefault(e.env, set()).update(e.seed_list)
