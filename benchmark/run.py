@@ -11,6 +11,7 @@ Usage:
                                                              #   and seeds of defaults and mujoco (sb3_zoo.py)
     python benchmark/run.py --suite fresh --workers 1        # the continuous rows of defaults and mujoco on the
                                                              #   seeds after theirs: where the bars are judged
+    python benchmark/run.py --suite fresh-peers --workers 1  # the peer on the fresh suite's envs and seeds
     python benchmark/run.py --suite defaults --aggregate-only  # rebuild tables and plots from saved CSVs
     python benchmark/run.py --suite mujoco --storage URL       # on each of many machines, a database between them;
                                                              #   with --aggregate-only, the tables (spread.py)
@@ -501,7 +502,9 @@ def write_readme_table(path: str, table: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--suite", choices=["report", "defaults", "mujoco", "peers", "beyond", "fresh", "tiny"])
+    parser.add_argument(
+        "--suite", choices=["report", "defaults", "mujoco", "peers", "beyond", "fresh", "fresh-peers", "tiny"]
+    )
     parser.add_argument("--seeds", type=int, default=None, help="seeds per experiment (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel (each run uses one torch thread)")
     parser.add_argument("--only", nargs="+", default=None, help="run only experiments whose name contains one of these")

@@ -210,6 +210,12 @@ def fresh_suite(seeds: int | None) -> list[Experiment]:
     ]
 
 
+def fresh_peers_suite(seeds: int | None) -> list[Experiment]:
+    """The peer of peers_suite on the fresh suite's experiments: the side-by-side on seeds no choice of ours saw."""
+    ours = fresh_suite(seeds)
+    return [dataclasses.replace(e, script="benchmark/sb3_zoo.py") for e in ours if "--env-kwargs" not in e.flags]
+
+
 # Small enough to run in seconds: the end-to-end test of this file, not a benchmark.
 TINY = (
     "--num-envs 2 --num-steps 64 --num-minibatches 2 --update-epochs 2 --hidden-sizes 16 16 --total-timesteps 2048"
@@ -233,6 +239,7 @@ def suite(name: str, seeds: int | None) -> list[Experiment]:
         "peers": peers_suite,
         "beyond": beyond_suite,
         "fresh": fresh_suite,
+        "fresh-peers": fresh_peers_suite,
         "tiny": tiny_suite,
     }
     return suites[name](seeds)

@@ -108,6 +108,19 @@ def test_fresh_suite_is_the_continuous_experiments_on_seeds_no_other_suite_ran()
         assert not set(twin.seed_list) & every_seed[e.env], e.name
 
 
+def test_fresh_peers_suite_is_the_peer_on_the_fresh_suites_seeds():
+    """--suite fresh-peers: each experiment of the peers suite (SB3 + rl-zoo3, its env and flags) that the fresh
+    suite also runs, on the fresh suite's seeds, so the two sides meet on seeds no choice of ours looked at."""
+    peers = {e.name: e for e in bench.suite("peers", None)}
+    fresh = {e.name: e for e in bench.suite("fresh", None)}
+    twins = bench.suite("fresh-peers", None)
+    assert sorted(e.name for e in twins) == sorted(set(peers) & set(fresh))
+    for e in twins:
+        peer = peers[e.name]
+        assert (e.script, e.env, e.flags) == (peer.script, peer.env, peer.flags), e.name
+        assert e.seed_list == fresh[e.name].seed_list, e.name
+
+
 def test_run_py_end_to_end_on_the_tiny_suite(tmp_path):
     """benchmark/run.py as documented, on its tiny suite (CartPole on seeds 1-2, Pendulum on 11), into --results: first
     `--only cartpole` (only its runs happen), then the whole suite (the finished runs are skipped, not redone), then
