@@ -64,6 +64,12 @@ CHANGES = {
         "`--gae-lambda 0.9`, and values and advantages recomputed before each epoch, from today's defaults",
         "--gae-lambda 0.9 --probe-recompute-adv",
     ),
+    "lambda0.95": (
+        "`--gae-lambda 0.95`, the default until issue 35, from today's defaults (lambda 0.9)",
+        "--gae-lambda 0.95",
+    ),
+    "targetkl0.03": ("`--target-kl 0.03`, from today's defaults (lambda 0.9)", "--target-kl 0.03"),
+    "epochs5": ("`--update-epochs 5`, from today's defaults (lambda 0.9)", "--update-epochs 5"),
     "actor27": (
         "the actor sees the first 27 features, not the contact forces; the critic sees all",
         "--probe-actor-sees 27",
