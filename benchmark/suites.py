@@ -153,11 +153,15 @@ def mujoco_suite(seeds: int | None) -> list[Experiment]:
     return exps
 
 
-def peers_suite(seeds: int | None) -> list[Experiment]:
-    """The peer, SB3's PPO with rl-zoo3's hyperparameters (benchmark/sb3_zoo.py), on each experiment of the defaults
-    and mujoco suites that runs an env as Gymnasium defines it: the same name, env, budget or target, and seeds."""
-    ours = defaults_suite(seeds) + mujoco_suite(seeds)
+def as_peer(ours: list[Experiment]) -> list[Experiment]:
+    """The peer, SB3's PPO with rl-zoo3's hyperparameters (benchmark/sb3_zoo.py), on each of these experiments that
+    runs an env as Gymnasium defines it: the same name, env, budget or target, and seeds."""
     return [dataclasses.replace(e, script="benchmark/sb3_zoo.py") for e in ours if "--env-kwargs" not in e.flags]
+
+
+def peers_suite(seeds: int | None) -> list[Experiment]:
+    """The peer on the experiments of the defaults and mujoco suites."""
+    return as_peer(defaults_suite(seeds) + mujoco_suite(seeds))
 
 
 # ppo_continuous.py's defaults until the MuJoCo preset replaced them (issue 17), spelled out so that the two sets
@@ -211,9 +215,8 @@ def fresh_suite(seeds: int | None) -> list[Experiment]:
 
 
 def fresh_peers_suite(seeds: int | None) -> list[Experiment]:
-    """The peer of peers_suite on the fresh suite's experiments: the side-by-side on seeds no choice of ours saw."""
-    ours = fresh_suite(seeds)
-    return [dataclasses.replace(e, script="benchmark/sb3_zoo.py") for e in ours if "--env-kwargs" not in e.flags]
+    """The peer on the fresh suite's experiments: the side-by-side on seeds no choice of ours looked at."""
+    return as_peer(fresh_suite(seeds))
 
 
 # Small enough to run in seconds: the end-to-end test of this file, not a benchmark.
