@@ -94,7 +94,7 @@ class Args:
     """GAE lambda: 0 is one-step TD (low variance, biased), 1 is Monte Carlo (unbiased, noisy)."""
     num_minibatches: int = 32
     """Minibatches per epoch; must divide `num_envs * num_steps`."""
-    update_epochs: int = 10
+    update_epochs: int = 5
     """Passes over each rollout (K in the paper). Typical: 3 to 20."""
     norm_adv: bool = True
     """Normalize advantages to zero mean and unit std within each minibatch."""

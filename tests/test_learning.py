@@ -23,10 +23,10 @@ def test_cartpole_learns(tmp_path):
 
 
 def test_pendulum_learns(tmp_path):
-    """R20 at 40,960 steps (20 iterations; a suite run that reached -200 sooner counts with its R20 then): -737
-    to -180 over the suite's 10 seeds, median -333 (seed 1 ends at -540 on the machine that ran the suite); the
-    first 20 episodes' mean: -1,346 to -1,110; the gain between the two: 474 to 1,018."""
+    """R20 at 51,200 steps (25 iterations; a suite run that reached -200 sooner counts with its R20 then): -683
+    to -185 over the suite's 10 seeds, median -194 (seed 1 ends at -476 on the machine that ran the suite); the
+    first 20 episodes' mean: -1,351 to -1,137; the gain between the two: 463 to 1,151."""
     mod = SCRIPTS["continuous"]
-    result = mod.train(mod.Args(total_timesteps=40_960, log_dir=str(tmp_path), eval_episodes=0))
+    result = mod.train(mod.Args(total_timesteps=51_200, log_dir=str(tmp_path), eval_episodes=0))
     returns = returns_of(result["run_dir"])
     assert returns[-20:].mean() > -1000 and returns[-20:].mean() - returns[:20].mean() > 300
