@@ -70,6 +70,10 @@ CHANGES = {
     ),
     "targetkl0.03": ("`--target-kl 0.03`, from today's defaults (lambda 0.9)", "--target-kl 0.03"),
     "epochs5": ("`--update-epochs 5`, from today's defaults (lambda 0.9)", "--update-epochs 5"),
+    "gamma0.999": (
+        "`--gamma 0.999`, rl-zoo3's discount for LunarLander, from today's defaults (5 epochs)",
+        "--gamma 0.999",
+    ),
     "actor27": (
         "the actor sees the first 27 features, not the contact forces; the critic sees all",
         "--probe-actor-sees 27",
