@@ -74,6 +74,7 @@ CHANGES = {
         "`--gamma 0.999`, rl-zoo3's discount for LunarLander, from today's defaults (5 epochs)",
         "--gamma 0.999",
     ),
+    "gamma0.997": ("`--gamma 0.997`, from today's defaults (5 epochs)", "--gamma 0.997"),
     "actor27": (
         "the actor sees the first 27 features, not the contact forces; the critic sees all",
         "--probe-actor-sees 27",
